@@ -1,0 +1,303 @@
+"""N-episode evaluation on fixed seeds: per-episode records, the paper's two tables (host).
+
+Every policy, scripted or learned, meets the same scenarios: episode ``i`` is reset with seed
+``seed + i``. An episode record holds the return under both reward modes (the shaped ``paper``
+reward and highway-env's own ``env`` reward, read from ``info`` on every step), its length, whether
+it ended in a crash or off the road, mean speed, progress and success. The summary is the mean ±
+std over episodes of the episode reward and of the collision indicator (the paper's
+``tab:avg_reward`` and ``tab:collision_rate``: "collision rate 0.20 ± 0.40" is the mean ± std of a
+0/1 variable over episodes).
+
+A policy is anything with ``reset(seed)`` and ``act(obs, env)`` (see
+:func:`hanoiworld_jax.envs.scripted.make_scripted_policy`); learned agents are wrapped to the same
+protocol.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class Policy(Protocol):
+    """What :func:`run_evaluation` needs from a policy."""
+
+    def reset(self, seed: int) -> None:
+        """Called before each episode with that episode's seed."""
+
+    def act(self, obs: np.ndarray, env: Any) -> Any:
+        """Returns the action for observation ``obs`` ([64, 64, 3] uint8)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeRecord:
+    """One evaluation episode."""
+
+    index: int
+    seed: int
+    reward: float
+    """Undiscounted return under the reward mode the evaluation was run with."""
+    reward_paper: float
+    """Undiscounted return under the paper's shaped reward."""
+    reward_env: float
+    """Undiscounted return under highway-env's own reward."""
+    length: int
+    crashed: bool
+    offroad: bool
+    """The ego was off the road on the last step."""
+    mean_speed: float
+    progress: float
+    """Metres travelled along the route."""
+    success: bool
+    """The episode ended without a crash."""
+    truncated: bool
+    """The episode was cut by the time limit (not by a crash or the task's own end)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Evaluate a policy for N episodes on fixed seeds and write the paper's two tables."""
+
+    task: str = "merge"
+    """Task name: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast."""
+    policy: str = "slower"
+    """Scripted policy (random, idle, slower, safe; circle for continuous highway)."""
+    episodes: int = 100
+    """Number of episodes; episode i is reset with seed `seed + i`."""
+    seed: int = 0
+    """Seed of the first episode."""
+    reward: Literal["paper", "env"] = "paper"
+    """Reward mode that `reward` in the tables refers to (both returns are always recorded)."""
+    action: Literal["discrete", "continuous"] = "discrete"
+    """Action space (continuous only on the highway tasks)."""
+    out: Path | None = None
+    """Output directory (default: runs/eval/<task>_<policy>_seed<seed>)."""
+    video_episodes: int = 0
+    """Record a video of the first this-many episodes."""
+    video_format: Literal["mp4", "gif"] = "mp4"
+    """Video container."""
+    render: bool | None = None
+    """Render frames; default: only when the policy needs them or a video is recorded."""
+    run_dir: Path | None = None
+    """Evaluate the trained agent of this run directory instead of a scripted policy."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.video_episodes < 0:
+            raise ValueError(f"video_episodes must be >= 0, got {self.video_episodes}")
+        if self.reward not in ("paper", "env"):
+            raise ValueError(f"reward must be 'paper' or 'env', got {self.reward!r}")
+        if self.action not in ("discrete", "continuous"):
+            raise ValueError(f"action must be 'discrete' or 'continuous', got {self.action!r}")
+        if self.video_format not in ("mp4", "gif"):
+            raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out is not None:
+            return Path(self.out)
+        name = "agent" if self.run_dir is not None else self.policy
+        return Path("runs") / "eval" / f"{self.task}_{name}_seed{self.seed}"
+
+
+def run_episode(
+    env: Any,
+    policy: Policy,
+    *,
+    seed: int,
+    index: int = 0,
+    reward_mode: str = "paper",
+    frames: list[np.ndarray] | None = None,
+) -> EpisodeRecord:
+    """Runs one episode with ``env.reset(seed=seed)``; appends frames if a list is given."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed)
+    if frames is not None:
+        frames.append(np.asarray(obs))
+    totals = {"paper": 0.0, "env": 0.0}
+    speeds: list[float] = []
+    progress = 0.0
+    length = 0
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = policy.act(obs, env)
+        obs, _, terminated, truncated, info = env.step(action)
+        length += 1
+        totals["paper"] += float(info["reward_paper"])
+        totals["env"] += float(info["reward_env"])
+        speeds.append(float(info["speed"]))
+        progress += float(info["progress"])
+        if frames is not None:
+            frames.append(np.asarray(obs))
+    crashed = bool(info["crashed"])
+    return EpisodeRecord(
+        index=index,
+        seed=seed,
+        reward=totals[reward_mode],
+        reward_paper=totals["paper"],
+        reward_env=totals["env"],
+        length=length,
+        crashed=crashed,
+        offroad=bool(info["offroad"]),
+        mean_speed=float(np.mean(speeds)) if speeds else 0.0,
+        progress=progress,
+        success=bool(info.get("success", not crashed)),
+        truncated=bool(truncated and not terminated),
+    )
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    array = np.asarray(values, dtype=np.float64)
+    # Population std over episodes, as the paper's "0.200 ± 0.400" for a 0/1 variable.
+    return float(array.mean()), float(array.std())
+
+
+def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
+    """Mean ± std over episodes of each numeric field of the records."""
+    if not records:
+        raise ValueError("summarize needs at least one episode record")
+    summary: dict[str, Any] = {"episodes": len(records), "seeds": [r.seed for r in records]}
+    fields = {
+        "reward": [r.reward for r in records],
+        "reward_paper": [r.reward_paper for r in records],
+        "reward_env": [r.reward_env for r in records],
+        "collision_rate": [float(r.crashed) for r in records],
+        "offroad_rate": [float(r.offroad) for r in records],
+        "success_rate": [float(r.success) for r in records],
+        "length": [float(r.length) for r in records],
+        "mean_speed": [r.mean_speed for r in records],
+        "progress": [r.progress for r in records],
+    }
+    for name, values in fields.items():
+        mean, std = _mean_std(values)
+        summary[name] = {"mean": mean, "std": std}
+    return summary
+
+
+def format_pm(stat: dict[str, float], digits: int = 3) -> str:
+    """``{"mean": m, "std": s}`` as ``"m ± s"``."""
+    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+SUMMARY_COLUMNS = (
+    ("collision_rate", "collision rate", 3),
+    ("reward_paper", "reward (paper)", 2),
+    ("reward_env", "reward (env)", 2),
+    ("success_rate", "success", 2),
+    ("mean_speed", "speed m/s", 1),
+    ("length", "length", 1),
+)
+
+
+def markdown_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
+    """Rows of ``(task, policy, summary)`` as a markdown table, mean ± std over episodes."""
+    header = "| task | policy | episodes | " + " | ".join(c[1] for c in SUMMARY_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (3 + len(SUMMARY_COLUMNS))]
+    for task, policy, summary in rows:
+        cells = [format_pm(summary[key], digits) for key, _, digits in SUMMARY_COLUMNS]
+        lines.append(f"| {task} | {policy} | {summary['episodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_video(frames: Sequence[np.ndarray], path: Path, *, fps: int = 5, scale: int = 4) -> Path:
+    """Writes uint8 [H, W, 3] frames as an mp4 or gif, upscaled ``scale``x (nearest)."""
+    import imageio.v2 as imageio
+
+    big = [np.repeat(np.repeat(f, scale, axis=0), scale, axis=1) for f in frames]
+    if path.suffix == ".gif":
+        imageio.mimsave(path, big, duration=1.0 / fps, loop=0)
+    else:
+        imageio.mimsave(path, big, fps=fps, macro_block_size=1)
+    return path
+
+
+def run_evaluation(
+    cfg: EvalConfig,
+    *,
+    policy: Policy | None = None,
+    policy_name: str | None = None,
+    needs_frames: bool = False,
+    progress: Callable[[int, EpisodeRecord], None] | None = None,
+    env_factory: Callable[..., Any] | None = None,
+) -> dict[str, Any]:
+    """Runs ``cfg.episodes`` episodes and writes episodes.jsonl, summary.json, summary.md.
+
+    Args:
+        cfg: the evaluation config.
+        policy: a policy object; default: the scripted policy ``cfg.policy``.
+        policy_name: the name written into the tables (default ``cfg.policy``).
+        needs_frames: the policy reads the rendered frames (learned agents do).
+        progress: called after each episode with ``(index, record)``.
+        env_factory: builds the env as ``make_env`` does (tests pass a fake).
+
+    Returns:
+        The summary dict (also written to ``out_dir/summary.json``).
+    """
+    if env_factory is None:
+        from hanoiworld_jax.envs import make_env as env_factory
+    if policy is None:
+        from hanoiworld_jax.envs.scripted import make_scripted_policy
+
+        policy = make_scripted_policy(cfg.policy, action=cfg.action, seed=cfg.seed)
+    name = policy_name or cfg.policy
+    render = cfg.render if cfg.render is not None else (needs_frames or cfg.video_episodes > 0)
+    if needs_frames and not render:
+        raise ValueError("this policy reads frames: evaluate with render=True")
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    env = env_factory(cfg.task, reward=cfg.reward, action=cfg.action, render=render)
+    records: list[EpisodeRecord] = []
+    start = time.perf_counter()
+    try:
+        with open(out / "episodes.jsonl.tmp", "w") as fh:
+            for i in range(cfg.episodes):
+                frames: list[np.ndarray] | None = [] if i < cfg.video_episodes else None
+                record = run_episode(
+                    env, policy, seed=cfg.seed + i, index=i, reward_mode=cfg.reward, frames=frames
+                )
+                records.append(record)
+                fh.write(json.dumps(dataclasses.asdict(record)) + "\n")
+                fh.flush()
+                if frames:
+                    write_video(frames, out / f"episode_{i:03d}.{cfg.video_format}")
+                if progress is not None:
+                    progress(i, record)
+        os.replace(out / "episodes.jsonl.tmp", out / "episodes.jsonl")
+    finally:
+        env.close()
+    summary = summarize(records)
+    summary.update(
+        task=cfg.task,
+        policy=name,
+        reward_mode=cfg.reward,
+        action=cfg.action,
+        first_seed=cfg.seed,
+        wall_seconds=time.perf_counter() - start,
+        env_steps=int(sum(r.length for r in records)),
+    )
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _write_atomic(out / "summary.md", markdown_table([(cfg.task, name, summary)]))
+    return summary
+
+
+def collision_std_error(summary: dict[str, Any]) -> float:
+    """Standard error of the collision rate (std / sqrt(episodes))."""
+    return summary["collision_rate"]["std"] / math.sqrt(summary["episodes"])

@@ -1,0 +1,121 @@
+"""Evaluation harness wiring, on a counting fake env (no highway-env)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hanoiworld_jax.evaluation import (
+    EvalConfig,
+    markdown_table,
+    run_evaluation,
+    summarize,
+)
+
+
+class CountingEnv:
+    """Episode with seed s lasts 3 + s % 4 steps; crashes when s is odd. Rewards are step counts."""
+
+    def __init__(self) -> None:
+        self.resets: list[int] = []
+        self.closed = False
+
+    def reset(self, *, seed: int):
+        self.resets.append(seed)
+        self.seed, self.t = seed, 0
+        return np.full((64, 64, 3), seed % 255, np.uint8), {}
+
+    def step(self, action):
+        self.t += 1
+        last = self.t == 3 + self.seed % 4
+        crashed = last and self.seed % 2 == 1
+        info = {
+            "reward_paper": float(self.t),
+            "reward_env": 0.5,
+            "speed": 20.0 + action,
+            "progress": 4.0,
+            "crashed": crashed,
+            "offroad": False,
+            "success": last and not crashed,
+        }
+        obs = np.full((64, 64, 3), self.t, np.uint8)
+        return obs, info["reward_paper"], crashed, last and not crashed, info
+
+    def close(self):
+        self.closed = True
+
+
+class ConstantPolicy:
+    def __init__(self) -> None:
+        self.seeds: list[int] = []
+
+    def reset(self, seed: int) -> None:
+        self.seeds.append(seed)
+
+    def act(self, obs, env):
+        return 1
+
+
+def _evaluate(tmp_path, **kwargs):
+    env = CountingEnv()
+    policy = ConstantPolicy()
+    cfg = EvalConfig(task="fake", policy="constant", out=tmp_path, **kwargs)
+    summary = run_evaluation(cfg, policy=policy, env_factory=lambda *a, **k: env)
+    return env, policy, summary
+
+
+def test_run_evaluation__seeds_are_consecutive_and_shared_with_policy(tmp_path):
+    env, policy, _ = _evaluate(tmp_path, episodes=5, seed=10)
+    assert env.resets == [10, 11, 12, 13, 14]
+    assert policy.seeds == env.resets
+    assert env.closed
+
+
+def test_run_evaluation__records_and_summary_match_hand_values(tmp_path):
+    _, _, summary = _evaluate(tmp_path, episodes=2, seed=0)
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    # seed 0: 3 steps, rewards 1+2+3; seed 1: 4 steps, crash, rewards 1+2+3+4.
+    assert [r["length"] for r in records] == [3, 4]
+    assert [r["reward_paper"] for r in records] == [6.0, 10.0]
+    assert [r["reward_env"] for r in records] == [1.5, 2.0]
+    assert [r["crashed"] for r in records] == [False, True]
+    assert [r["truncated"] for r in records] == [True, False]
+    assert records[0]["mean_speed"] == pytest.approx(21.0)
+    assert records[1]["progress"] == pytest.approx(16.0)
+    assert summary["collision_rate"] == {"mean": 0.5, "std": 0.5}
+    assert summary["reward"]["mean"] == pytest.approx(8.0)
+    assert summary["reward"]["std"] == pytest.approx(2.0)
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["collision_rate"]["mean"] == 0.5
+    assert "0.500 ± 0.500" in (tmp_path / "summary.md").read_text()
+
+
+def test_run_evaluation__env_reward_mode_selects_env_return(tmp_path):
+    _, _, summary = _evaluate(tmp_path, episodes=2, reward="env")
+    assert summary["reward"]["mean"] == pytest.approx(1.75)
+
+
+def test_run_evaluation__writes_video_of_first_episodes(tmp_path):
+    _evaluate(tmp_path, episodes=3, video_episodes=1, video_format="gif", render=True)
+    assert (tmp_path / "episode_000.gif").stat().st_size > 0
+    assert not (tmp_path / "episode_001.gif").exists()
+
+
+def test_eval_config__rejects_bad_values():
+    with pytest.raises(ValueError, match="episodes"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="reward"):
+        EvalConfig(reward="shaped")
+
+
+def test_summarize__empty_is_an_error():
+    with pytest.raises(ValueError, match="at least one"):
+        summarize([])
+
+
+def test_markdown_table__has_one_row_per_summary(tmp_path):
+    _, _, summary = _evaluate(tmp_path, episodes=2)
+    table = markdown_table([("fake", "a", summary), ("fake", "b", summary)])
+    assert len(table.strip().splitlines()) == 4
