@@ -1,0 +1,53 @@
+"""Driving environments, the paper's reward shaping and scripted policies. Host code.
+
+Importing this package sets ``SDL_VIDEODRIVER=offscreen`` (before pygame is imported) so that
+highway-env can draw frames headless; see :mod:`hanoiworld_jax.envs.render`.
+"""
+
+from hanoiworld_jax.envs.render import ensure_offscreen_video
+
+ensure_offscreen_video()
+
+from hanoiworld_jax.envs.render import FrameRenderer, RenderSpec  # noqa: E402
+from hanoiworld_jax.envs.reward import (  # noqa: E402
+    HIGHWAY_REWARD,
+    MERGE_REWARD,
+    ROUNDABOUT_REWARD,
+    TERM_NAMES,
+    RewardParams,
+    paper_reward,
+)
+from hanoiworld_jax.envs.scripted import (  # noqa: E402
+    SCRIPTED_POLICIES,
+    ScriptedPolicy,
+    make_scripted_policy,
+)
+from hanoiworld_jax.envs.tasks import (  # noqa: E402
+    ACTION_NAMES,
+    TASKS,
+    DrivingEnv,
+    TaskSpec,
+    get_task,
+    make_env,
+)
+
+__all__ = [
+    "ACTION_NAMES",
+    "HIGHWAY_REWARD",
+    "MERGE_REWARD",
+    "ROUNDABOUT_REWARD",
+    "SCRIPTED_POLICIES",
+    "TASKS",
+    "TERM_NAMES",
+    "DrivingEnv",
+    "FrameRenderer",
+    "RenderSpec",
+    "RewardParams",
+    "ScriptedPolicy",
+    "TaskSpec",
+    "ensure_offscreen_video",
+    "get_task",
+    "make_env",
+    "make_scripted_policy",
+    "paper_reward",
+]

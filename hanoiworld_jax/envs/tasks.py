@@ -1,0 +1,398 @@
+"""The paper's driving tasks as gymnasium environments with 64x64 RGB frames. Host code.
+
+Six tasks, all on highway-env 1.12.1's ``-v0`` ids (the paper predates the ``-v1`` ids, whose NPCs
+behave differently), all with a 5 Hz policy (one action per 0.2 s):
+
+======================  ==================  ====================================  ===========
+task                    highway-env id      changes to the id's defaults          step limit
+======================  ==================  ====================================  ===========
+``highway``             highway-v0          50 vehicles, density 1.5              200
+``merge``               merge-v0            --                                    800
+``roundabout``          roundabout-v0       --                                    800
+``highway-fast``        highway-fast-v0     (its own 20 vehicles, 3 lanes, 5 Hz   200
+                                            simulation, no NPC-NPC collisions)
+``merge-fast``          merge-v0            simulation_frequency 5                800
+``roundabout-fast``     roundabout-v0       simulation_frequency 5                800
+======================  ==================  ====================================  ===========
+
+Each env keeps its own end (highway: ``duration`` 40 s = 200 steps, highway-fast 30 s = 151
+steps (highway-env's time accumulates 0.2 s in floating point and stops at time >= 30); merge:
+ego past x = 370 m, crash; roundabout: 11 s = 56 steps, crash) and gets a gymnasium ``TimeLimit``
+at the table's step limit on top (a truncation, not a termination). With 5 Hz the highway limit
+coincides with highway-v0's 40 s; on merge and roundabout the env's own end comes first.
+
+Measured episode lengths (policy steps, render=False, seeds 0-4; highway seeds 0-1):
+always-SLOWER: highway 200, highway-fast 151, merge / merge-fast 79-84 (ego past x = 370 m at
+20 m/s), roundabout / roundabout-fast 56 (it stops before the ring). Random: highway 10-29,
+highway-fast 9-89, merge 20-70, roundabout 8 or 56 (crash or time-out).
+
+Observation: ``uint8 [64, 64, 3]`` (H, W, C), drawn once per policy step by highway-env's
+renderer (see :mod:`hanoiworld_jax.envs.render` for the scale). Actions: ``Discrete(5)``
+meta-actions (0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER), or on the highway tasks
+``Box(-1, 1, (2,))`` [acceleration, steering] mapped to +-5 m/s^2 and +-pi/4 rad. merge-v0 and
+roundabout-v0 crash on 2-D continuous actions in highway-env 1.12.1 and are refused.
+
+Rewards: ``reward="paper"`` (default; :mod:`hanoiworld_jax.envs.reward`) or ``reward="env"``
+(highway-env's own). Both are in ``info`` on every step, with the shaped terms, so one run
+gives both returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from hanoiworld_jax.envs import reward as reward_lib
+from hanoiworld_jax.envs.render import FrameRenderer, RenderSpec, ensure_offscreen_video
+
+ACTION_NAMES: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+"""highway-env's DiscreteMetaAction order."""
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+
+REWARD_MODES: tuple[str, ...] = ("paper", "env")
+ACTION_MODES: tuple[str, ...] = ("discrete", "continuous")
+
+# Keys of the highway-env config that make_env owns: the observation is replaced by our frames
+# and the action type is chosen with make_env's ``action`` argument.
+_RESERVED_KEYS = ("observation", "action")
+# highway-env computes this observation on every step; an empty attribute list makes it free
+# (the default Kinematics observation builds a pandas table each step). Dynamics do not depend
+# on the observation type.
+_CHEAP_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
+
+HIGHWAY_RENDER = RenderSpec(scaling=1.25, centering=(0.25, 0.5))
+ROUNDABOUT_RENDER = RenderSpec(scaling=1.0, centering=(0.5, 0.6))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """One driving task."""
+
+    name: str
+    """Task name (a key of :data:`TASKS`)."""
+    env_id: str
+    """highway-env gymnasium id (-v0)."""
+    env_config: Mapping[str, Any]
+    """highway-env config overrides applied on top of the id's defaults."""
+    max_episode_steps: int
+    """TimeLimit in policy steps (truncation), on top of the env's own end."""
+    policy_frequency: int
+    """Actions per simulated second (Hz)."""
+    continuous_ok: bool
+    """Whether ``action="continuous"`` is supported."""
+    reward_params: reward_lib.RewardParams
+    """The paper's Table 1 column for this task."""
+    render: RenderSpec = HIGHWAY_RENDER
+    """Frame size and scale."""
+
+    def __post_init__(self) -> None:
+        if not self.env_id.endswith("-v0"):
+            raise ValueError(f"env_id must be a -v0 id (the paper's), got {self.env_id!r}")
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        if self.policy_frequency < 1:
+            raise ValueError(f"policy_frequency must be >= 1 Hz, got {self.policy_frequency}")
+        bad = [k for k in _RESERVED_KEYS if k in self.env_config]
+        if bad:
+            raise ValueError(f"env_config must not set {bad}: make_env owns them")
+        # A read-only copy, so that a TaskSpec cannot be changed through its dict.
+        object.__setattr__(self, "env_config", types.MappingProxyType(dict(self.env_config)))
+
+
+TASKS: dict[str, TaskSpec] = {
+    "highway": TaskSpec(
+        name="highway",
+        env_id="highway-v0",
+        env_config={"vehicles_count": 50, "vehicles_density": 1.5},
+        max_episode_steps=200,
+        policy_frequency=5,
+        continuous_ok=True,
+        reward_params=reward_lib.HIGHWAY_REWARD,
+    ),
+    "merge": TaskSpec(
+        name="merge",
+        env_id="merge-v0",
+        env_config={},
+        max_episode_steps=800,
+        policy_frequency=5,
+        continuous_ok=False,
+        reward_params=reward_lib.MERGE_REWARD,
+    ),
+    "roundabout": TaskSpec(
+        name="roundabout",
+        env_id="roundabout-v0",
+        env_config={},
+        max_episode_steps=800,
+        policy_frequency=5,
+        continuous_ok=False,
+        reward_params=reward_lib.ROUNDABOUT_REWARD,
+        render=ROUNDABOUT_RENDER,
+    ),
+    "highway-fast": TaskSpec(
+        name="highway-fast",
+        env_id="highway-fast-v0",
+        env_config={},
+        max_episode_steps=200,
+        policy_frequency=5,
+        continuous_ok=True,
+        reward_params=reward_lib.HIGHWAY_REWARD,
+    ),
+    "merge-fast": TaskSpec(
+        name="merge-fast",
+        env_id="merge-v0",
+        env_config={"simulation_frequency": 5},
+        max_episode_steps=800,
+        policy_frequency=5,
+        continuous_ok=False,
+        reward_params=reward_lib.MERGE_REWARD,
+    ),
+    "roundabout-fast": TaskSpec(
+        name="roundabout-fast",
+        env_id="roundabout-v0",
+        env_config={"simulation_frequency": 5},
+        max_episode_steps=800,
+        policy_frequency=5,
+        continuous_ok=False,
+        reward_params=reward_lib.ROUNDABOUT_REWARD,
+        render=ROUNDABOUT_RENDER,
+    ),
+}
+"""The paper's tasks and their CPU-friendly variants, by name."""
+
+
+def _valid(values: Any) -> str:
+    return ", ".join(repr(v) for v in values)
+
+
+def get_task(task: str) -> TaskSpec:
+    """The :class:`TaskSpec` named ``task``; ValueError listing the valid names otherwise."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {_valid(TASKS)}")
+    return TASKS[task]
+
+
+def _register_highway_env() -> None:
+    ensure_offscreen_video()
+    import highway_env  # noqa: F401  (importing it registers the ids)
+
+
+def _default_env_config(env_id: str) -> dict[str, Any]:
+    _register_highway_env()
+    creator = gymnasium.envs.registration.load_env_creator(gymnasium.spec(env_id).entry_point)
+    return creator.default_config()
+
+
+class DrivingEnv(gymnasium.Wrapper):
+    """A highway-env task with RGB frames, the paper's reward and rich ``info``.
+
+    Wraps ``TimeLimit(highway-env)``; built by :func:`make_env`. ``info`` on reset and on every
+    step holds: ``crashed``, ``offroad``, ``speed`` (m/s), ``forward_speed`` (m/s along the
+    lane), ``progress`` (m along the route this step), ``lane_change``, ``reward_env``,
+    ``reward_paper``, ``reward_terms`` (dict keyed by ``reward.TERM_NAMES``), ``success`` (True on
+    the last step of an episode that ends without a crash), ``position`` (world x, y in m),
+    ``task``. On reset the per-step quantities are 0 / False.
+
+    Args:
+        env: ``TimeLimit`` around a highway-env environment configured for the task.
+        task: the task.
+        reward: "paper" or "env": which reward ``step`` returns.
+        reward_params: the paper reward's parameters.
+        render: draw real frames (False: all-zero frames, same dynamics, cheaper).
+    """
+
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        task: TaskSpec,
+        *,
+        reward: str,
+        reward_params: reward_lib.RewardParams,
+        render: bool,
+    ) -> None:
+        super().__init__(env)
+        self.task = task
+        self.reward_mode = reward
+        self.reward_params = reward_params
+        self.render_frames = render
+        self._renderer = FrameRenderer(env.unwrapped, task.render)
+        self._scene: reward_lib.Scene | None = None
+        self.observation_space = gymnasium.spaces.Box(0, 255, task.render.shape, dtype=np.uint8)
+        self.action_space = env.action_space
+
+    def _frame(self) -> np.ndarray:
+        return self._renderer.render() if self.render_frames else self._renderer.blank()
+
+    def _ego_info(self) -> dict[str, Any]:
+        scene = self._scene
+        ego = self.env.unwrapped.vehicle
+        return {
+            "crashed": bool(ego.crashed),
+            "offroad": not bool(ego.on_road),
+            "speed": float(ego.speed),
+            "forward_speed": float(scene.ego.forward_speed),
+            "position": (float(ego.position[0]), float(ego.position[1])),
+            "task": self.task.name,
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Resets the task; the same seed gives the same scenario (and frame)."""
+        _, _ = self.env.reset(seed=seed, options=options)
+        self._scene = reward_lib.scene_from_env(self.env.unwrapped)
+        info = self._ego_info()
+        info.update(
+            progress=0.0,
+            lane_change=False,
+            reward_env=0.0,
+            reward_paper=0.0,
+            reward_terms=dict.fromkeys(reward_lib.TERM_NAMES, 0.0),
+            success=False,
+        )
+        return self._frame(), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One policy step (0.2 s)."""
+        if self._scene is None:
+            raise RuntimeError("call reset() before step()")
+        base = self.env.unwrapped
+        ego = base.vehicle
+        lane_before = ego.lane
+        lane_index_before = ego.lane_index
+        position_before = np.array(ego.position, dtype=np.float64)
+        # The scene after the previous step (or reset) is the scene before this one: the
+        # simulator does not move between calls.
+        scene_before = self._scene
+
+        _, reward_env, terminated, truncated, _ = self.env.step(action)
+
+        ego = base.vehicle
+        scene = self._scene = reward_lib.scene_from_env(base)
+        crashed = bool(ego.crashed)
+        progress = reward_lib.progress_along_lane(lane_before, position_before, ego.position)
+        lane_changed = reward_lib.lane_change_event(
+            base.road.network, lane_index_before, ego.lane_index
+        )
+        smart = lane_changed and reward_lib.is_smart_lane_change(scene_before, self.reward_params)
+        last_step = bool(terminated or truncated)
+        reward_paper, terms = reward_lib.paper_reward(
+            scene,
+            progress=progress,
+            lane_changed=lane_changed,
+            smart_lane_change=smart,
+            crashed=crashed,
+            last_step=last_step,
+            env_reward=float(reward_env),
+            params=self.reward_params,
+        )
+        info = {
+            "crashed": crashed,
+            "offroad": not bool(ego.on_road),
+            "speed": float(ego.speed),
+            "forward_speed": float(scene.ego.forward_speed),
+            "position": (float(ego.position[0]), float(ego.position[1])),
+            "task": self.task.name,
+            "progress": progress,
+            "lane_change": lane_changed,
+            "reward_env": float(reward_env),
+            "reward_paper": reward_paper,
+            "reward_terms": terms,
+            "success": last_step and not crashed,
+        }
+        reward = reward_paper if self.reward_mode == "paper" else float(reward_env)
+        return self._frame(), reward, bool(terminated), bool(truncated), info
+
+    def close(self) -> None:
+        self._renderer.close()
+        super().close()
+
+
+def make_env(
+    task: str,
+    *,
+    reward: str = "paper",
+    action: str = "discrete",
+    render: bool = True,
+    reward_params: reward_lib.RewardParams | None = None,
+    max_episode_steps: int | None = None,
+    **env_overrides: Any,
+) -> gymnasium.Env:
+    """Builds one of :data:`TASKS` as a gymnasium environment.
+
+    Args:
+        task: a key of :data:`TASKS`.
+        reward: "paper" (the shaped reward) or "env" (highway-env's own) is what ``step``
+            returns; both are in ``info``.
+        action: "discrete" (Discrete(5) meta-actions) or "continuous" (Box(-1, 1, (2,))
+            [acceleration, steering]; highway tasks only).
+        render: True draws frames; False returns all-zero frames (same dynamics, cheaper).
+        reward_params: overrides the task's Table 1 column.
+        max_episode_steps: overrides the task's TimeLimit (policy steps).
+        **env_overrides: highway-env config keys of the task's env id, e.g. ``vehicles_count=10``.
+
+    Returns:
+        A :class:`DrivingEnv`: observations uint8 [64, 64, 3] (H, W, C).
+
+    Raises:
+        ValueError: unknown task, reward mode, action mode or config key; continuous actions on
+            a task without them; a bad max_episode_steps.
+    """
+    spec = get_task(task)
+    if reward not in REWARD_MODES:
+        raise ValueError(f"unknown reward mode {reward!r}; valid modes: {_valid(REWARD_MODES)}")
+    if action not in ACTION_MODES:
+        raise ValueError(f"unknown action mode {action!r}; valid modes: {_valid(ACTION_MODES)}")
+    if action == "continuous" and not spec.continuous_ok:
+        ok = [name for name, t in TASKS.items() if t.continuous_ok]
+        raise ValueError(
+            f"task {task!r} does not support continuous actions ({spec.env_id} crashes on 2-D "
+            f"continuous actions in highway-env 1.12.1); use action='discrete', or one of "
+            f"{_valid(ok)}"
+        )
+    if max_episode_steps is None:
+        max_episode_steps = spec.max_episode_steps
+    if not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+    defaults = _default_env_config(spec.env_id)
+    reserved = sorted(k for k in env_overrides if k in _RESERVED_KEYS)
+    if reserved:
+        raise ValueError(
+            f"config keys {reserved} are set by make_env (frames are the observation; choose "
+            f"the action type with action='discrete' or 'continuous')"
+        )
+    unknown = sorted(k for k in env_overrides if k not in defaults)
+    if unknown:
+        valid = sorted(k for k in defaults if k not in _RESERVED_KEYS)
+        raise ValueError(
+            f"unknown {spec.env_id} config keys {unknown}; valid keys: {_valid(valid)}"
+        )
+
+    config: dict[str, Any] = dict(spec.env_config)
+    config["policy_frequency"] = spec.policy_frequency
+    config["observation"] = dict(_CHEAP_OBSERVATION)
+    if action == "continuous":
+        # Replaces the whole action dict, which is fine on the highway tasks (their default is a
+        # bare DiscreteMetaAction); roundabout's target_speeds are kept since it stays discrete.
+        config["action"] = {"type": "ContinuousAction"}
+    config.update(env_overrides)
+
+    _register_highway_env()
+    with warnings.catch_warnings():
+        # gymnasium warns that -v0 is "out of date" now that highway-env ships -v1 ids; the -v0
+        # semantics are deliberate (module docstring).
+        warnings.filterwarnings("ignore", message=".*out of date.*")
+        base = gymnasium.make(spec.env_id, config=config, disable_env_checker=True)
+    env = gymnasium.wrappers.TimeLimit(base, max_episode_steps=max_episode_steps)
+    return DrivingEnv(
+        env,
+        spec,
+        reward=reward,
+        reward_params=reward_params if reward_params is not None else spec.reward_params,
+        render=render,
+    )
