@@ -1,0 +1,1 @@
+"""Tests for hanoiworld_jax.vjepa2."""
