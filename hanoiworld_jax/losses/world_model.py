@@ -1,0 +1,241 @@
+"""World-model losses (device world): data to data, per step ``[B, T]``.
+
+The paper's "RSSM-dynamic model training" (DreamerV3):
+
+- ``eq:L_pred``  L_pred = -log p(x_t|z_t,h_t) - log p(r_t|z_t,h_t) - log p(c_t|z_t,h_t): the
+  registry's ``decoder``, ``reward`` and ``continuation`` terms.
+- ``eq:continuation_loss`` the continue term is a binary cross-entropy.
+- ``eq:L_dyn``  L_dyn = max(1, KL(sg(q(z_t|h_t,x_t)) || p(z_t|h_t))): ``dynamics``.
+- ``eq:L_rep``  L_rep = max(1, KL(q(z_t|h_t,x_t) || sg(p(z_t|h_t)))): ``representation``.
+- L_model = L_pred + 0.5 L_dyn + 0.1 L_rep (:class:`WorldModelLossScales`).
+
+Every loss here receives network outputs and targets and never calls a network. A registry of
+named losses (:func:`make_world_model_losses`) pairs with :class:`WorldModelLossScales`, whose
+field names must equal the registry keys; :func:`world_model_loss` reports ``loss/<name>`` plus
+``loss/kl`` (the raw KL(q || p), no free bits) and ``loss/model`` (the weighted total): the six
+curves of the paper's appendix and the embedding decoder's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+
+from hanoiworld_jax.nets import dists
+
+Array = jax.Array
+LossFn = Callable[[Mapping[str, Array], Mapping[str, Array]], Array]
+"""``(outputs, targets) -> [B, T]`` per-step loss."""
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelLossScales:
+    """Weights of the world-model loss terms; field names equal the registry's keys."""
+
+    decoder: float = 1.0
+    """-log p(x|h,z), the observation (embedding or pixel) term of eq:L_pred."""
+    reward: float = 1.0
+    """-log p(r|h,z), two-hot reward term of eq:L_pred."""
+    continuation: float = 1.0
+    """-log p(c|h,z), eq:continuation_loss (BCE), the continue term of eq:L_pred."""
+    dynamics: float = 0.5
+    """eq:L_dyn (DreamerV3 2023 and the paper: 0.5)."""
+    representation: float = 0.1
+    """eq:L_rep (0.1)."""
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not value >= 0.0:
+                raise ValueError(f"WorldModelLossScales.{field.name} must be >= 0, got {value}")
+
+
+def symlog_mse(prediction: Array, target: Array) -> Array:
+    """Symlog squared error summed over the feature axis: -log p(x|h,z) up to constants.
+
+    The embedding decoder's term of eq:L_pred for HanoiWorld: the decoder predicts symlog(x)
+    and the squared error is summed over the E embedding features (DreamerV3 sums over vector
+    dimensions; a unit-variance Gaussian's -log p is half of it plus a constant).
+
+    Args:
+        prediction: [B, T, E] decoder outputs (in symlog space).
+        target: [B, T, E] observed embeddings (raw).
+
+    Returns:
+        [B, T] per-step loss.
+    """
+    return jnp.sum((prediction - dists.symlog(target)) ** 2, axis=-1)
+
+
+def reward_loss(logits: Array, reward: Array, bins: Array) -> Array:
+    """Two-hot NLL of the reward, -log p(r_t|z_t,h_t) in eq:L_pred.
+
+    Args:
+        logits: [B, T, K] reward head outputs.
+        reward: [B, T] observed rewards r_t.
+        bins: [K] symlog-space bin centres.
+
+    Returns:
+        [B, T] per-step loss.
+    """
+    return dists.twohot_nll(logits, reward, bins)
+
+
+def continuation_loss(logit: Array, cont: Array) -> Array:
+    """eq:continuation_loss: -[c log c_hat + (1 - c) log(1 - c_hat)], c_hat = sigmoid(logit).
+
+    Computed from the logit (log-sigmoid) so that confident predictions stay finite.
+
+    Args:
+        logit: [B, T] continue head outputs.
+        cont: [B, T] targets c_t = 1 - is_terminal_t in {0, 1}.
+
+    Returns:
+        [B, T] per-step loss.
+    """
+    return -(cont * jax.nn.log_sigmoid(logit) + (1.0 - cont) * jax.nn.log_sigmoid(-logit))
+
+
+def kl_divergence(post_log_probs: Array, prior_log_probs: Array) -> Array:
+    """KL(q || p) of the stochastic state, summed over its S categoricals.
+
+    Args:
+        post_log_probs: [B, T, S, K] log q(z_t|h_t,x_t).
+        prior_log_probs: [B, T, S, K] log p(z_t|h_t).
+
+    Returns:
+        [B, T] KL in nats.
+    """
+    return jnp.sum(dists.categorical_kl(post_log_probs, prior_log_probs), axis=-1)
+
+
+def dynamics_loss(post_log_probs: Array, prior_log_probs: Array, free_bits: float) -> Array:
+    """eq:L_dyn: max(free_bits, KL(sg(q) || p)); trains the prior toward the posterior only.
+
+    Args:
+        post_log_probs: [B, T, S, K] posterior log-probabilities (gradient stopped here).
+        prior_log_probs: [B, T, S, K] prior log-probabilities.
+        free_bits: the floor (1 nat in the paper); below it the term has no gradient.
+
+    Returns:
+        [B, T] per-step loss.
+    """
+    kl = kl_divergence(jax.lax.stop_gradient(post_log_probs), prior_log_probs)
+    return jnp.maximum(kl, free_bits)
+
+
+def representation_loss(post_log_probs: Array, prior_log_probs: Array, free_bits: float) -> Array:
+    """eq:L_rep: max(free_bits, KL(q || sg(p))); trains the posterior toward the prior only.
+
+    Args:
+        post_log_probs: [B, T, S, K] posterior log-probabilities.
+        prior_log_probs: [B, T, S, K] prior log-probabilities (gradient stopped here).
+        free_bits: the floor (1 nat in the paper).
+
+    Returns:
+        [B, T] per-step loss.
+    """
+    kl = kl_divergence(post_log_probs, jax.lax.stop_gradient(prior_log_probs))
+    return jnp.maximum(kl, free_bits)
+
+
+def make_world_model_losses(
+    *,
+    bins: Array,
+    free_bits: float,
+    decoder_loss: Callable[[Array, Array], Array] = symlog_mse,
+) -> dict[str, LossFn]:
+    """The registry of named world-model losses.
+
+    Each entry maps ``(outputs, targets)`` to a ``[B, T]`` loss. ``outputs`` holds
+    ``decoded`` (whatever the observation model's decoder emits), ``reward_logits`` [B,T,K],
+    ``cont_logit`` [B,T], ``post_log_probs`` and ``prior_log_probs`` [B,T,S,K]; ``targets``
+    holds ``obs`` (the observation model's target), ``reward`` [B,T] and ``cont`` [B,T].
+
+    Args:
+        bins: [K] reward bins (symlog space).
+        free_bits: KL floor of eq:L_dyn and eq:L_rep.
+        decoder_loss: the observation model's ``(decoded, obs) -> [B, T]`` -log p(x|h,z)
+            (:func:`symlog_mse` for HanoiWorld's embeddings; a pixel model passes its own).
+
+    Returns:
+        ``{name: loss_fn}`` with the field names of :class:`WorldModelLossScales`.
+    """
+    return {
+        "decoder": lambda out, tgt: decoder_loss(out["decoded"], tgt["obs"]),
+        "reward": lambda out, tgt: reward_loss(out["reward_logits"], tgt["reward"], bins),
+        "continuation": lambda out, tgt: continuation_loss(out["cont_logit"], tgt["cont"]),
+        "dynamics": lambda out, tgt: dynamics_loss(
+            out["post_log_probs"], out["prior_log_probs"], free_bits
+        ),
+        "representation": lambda out, tgt: representation_loss(
+            out["post_log_probs"], out["prior_log_probs"], free_bits
+        ),
+    }
+
+
+def check_scales_match(losses: Mapping[str, LossFn], scales: object) -> None:
+    """Raise ValueError unless the registry keys equal the scales dataclass's field names."""
+    names = {f.name for f in dataclasses.fields(scales)}  # type: ignore[arg-type]
+    if set(losses) != names:
+        raise ValueError(
+            f"loss registry keys {sorted(losses)} do not match {type(scales).__name__} fields "
+            f"{sorted(names)}: add a scale for every registered loss (and a loss for every scale)"
+        )
+
+
+def world_model_loss(
+    losses: Mapping[str, LossFn],
+    scales: WorldModelLossScales,
+    outputs: Mapping[str, Array],
+    targets: Mapping[str, Array],
+) -> tuple[Array, dict[str, Array]]:
+    """L_model = sum_name scale_name * loss_name per step, and its metrics.
+
+    Args:
+        losses: the registry (:func:`make_world_model_losses`).
+        scales: weights; fields must equal the registry keys.
+        outputs: network outputs, see :func:`make_world_model_losses`.
+        targets: targets, see :func:`make_world_model_losses`.
+
+    Returns:
+        (total [B, T], metrics) with scalar means ``loss/<name>``, ``loss/kl`` (raw KL(q||p)) and
+        ``loss/model`` (mean of total).
+    """
+    check_scales_match(losses, scales)
+    total = None
+    metrics: dict[str, Array] = {}
+    for name, fn in losses.items():
+        value = fn(outputs, targets)
+        metrics[f"loss/{name}"] = jnp.mean(value)
+        weighted = getattr(scales, name) * value
+        total = weighted if total is None else total + weighted
+    metrics["loss/kl"] = jnp.mean(
+        kl_divergence(outputs["post_log_probs"], outputs["prior_log_probs"])
+    )
+    metrics["loss/model"] = jnp.mean(total)
+    return total, metrics
+
+
+def default_world_model_losses(bins: Array, free_bits: float) -> dict[str, LossFn]:
+    """HanoiWorld's registry: :func:`make_world_model_losses` with the symlog-MSE decoder."""
+    return make_world_model_losses(bins=bins, free_bits=free_bits, decoder_loss=symlog_mse)
+
+
+__all__ = [
+    "LossFn",
+    "WorldModelLossScales",
+    "check_scales_match",
+    "continuation_loss",
+    "default_world_model_losses",
+    "dynamics_loss",
+    "kl_divergence",
+    "make_world_model_losses",
+    "representation_loss",
+    "reward_loss",
+    "symlog_mse",
+    "world_model_loss",
+]
