@@ -12,7 +12,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from collections.abc import Mapping
@@ -83,15 +82,26 @@ def read_metrics(path: str | Path, kind: str | None = None) -> list[dict[str, An
 
 
 def git_commit(cwd: str | Path | None = None) -> str | None:
-    """The current git commit of the source tree, or None outside a checkout."""
+    """The current git commit of the source tree, or None outside a checkout.
+
+    Read from ``.git`` directly: spawning ``git`` would fork a process that already runs JAX's
+    threads (JAX warns that this may deadlock).
+    """
     root = Path(cwd) if cwd is not None else Path(__file__).resolve().parent.parent
+    git = root / ".git"
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head or None
+        ref = head[5:]
+        if (git / ref).exists():
+            return (git / ref).read_text().strip() or None
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split()[0]
+    except OSError:
         return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
+    return None
 
 
 def run_meta() -> dict[str, Any]:
