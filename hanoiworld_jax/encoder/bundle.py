@@ -1,0 +1,320 @@
+"""The encoder bundle: what the agent loads with one argument (host world: file I/O).
+
+Layout of a bundle directory::
+
+    bundle/
+      bundle.json     {"format": "hanoiworld-encoder-bundle", "version": 1, "embed_dim": E,
+                       "image_size": S, "token_grid": [h, w], "head": {...HeadConfig...},
+                       "metadata": {...}}
+      backbone/       the frozen backbone, written by hanoiworld_jax.vjepa2.save
+      head.msgpack    the student head's parameters (bottleneck, spatial predictor, mask token)
+
+It is written into a temporary sibling directory and renamed into place, so a crash never leaves
+a half-written bundle. :func:`load_bundle` gives an :class:`EncoderBundle` whose ``embed`` is
+the jitted batched embedding collectors call once per environment step.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from hanoiworld_jax.encoder.config import HeadConfig
+from hanoiworld_jax.encoder.embed import make_embed_fn, token_grid
+from hanoiworld_jax.nets.jepa_head import JEPAHead
+from hanoiworld_jax.vjepa2 import io as vjepa2_io
+from hanoiworld_jax.vjepa2.configs import VJEPA2Config
+
+BUNDLE_FORMAT = "hanoiworld-encoder-bundle"
+BUNDLE_VERSION = 1
+BUNDLE_FILE = "bundle.json"
+BACKBONE_DIR = "backbone"
+HEAD_FILE = "head.msgpack"
+
+
+class EncoderBundleError(ValueError):
+    """An encoder bundle is missing, malformed, truncated or inconsistent."""
+
+
+def head_param_shapes(head: HeadConfig, backbone_width: int, grid: tuple[int, int]) -> Any:
+    """Shape tree of :class:`JEPAHead` params (computed with ``jax.eval_shape``)."""
+    tokens = jax.ShapeDtypeStruct((1, grid[0] * grid[1], backbone_width), jnp.float32)
+    mask = jax.ShapeDtypeStruct((1, grid[0] * grid[1]), jnp.bool_)
+    module = JEPAHead(head.features, head.hidden)
+    variables = jax.eval_shape(
+        lambda t, m: module.init(jax.random.key(0), t, m, grid), tokens, mask
+    )
+    return variables["params"]
+
+
+def save_bundle(
+    path: str | Path,
+    backbone_config: VJEPA2Config,
+    backbone_params: Mapping[str, Any],
+    head: HeadConfig,
+    head_params: Mapping[str, Any],
+    image_size: int,
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
+    """Writes an encoder bundle atomically (temporary directory + rename).
+
+    Args:
+        path: bundle directory to create or replace.
+        backbone_config: architecture of the frozen backbone.
+        backbone_params: its ``VisionTransformer`` params.
+        head: head architecture and pooling.
+        head_params: the student :class:`JEPAHead` params.
+        image_size: backbone input side in pixels.
+        metadata: JSON-serialisable extras (task, steps, probe numbers, ...).
+
+    Returns:
+        The bundle path.
+
+    Raises:
+        ValueError: params that do not match the configs.
+        EncoderBundleError: ``path`` exists and is not an encoder bundle.
+    """
+    path = Path(path)
+    grid = token_grid(backbone_config, image_size)
+    problems = vjepa2_io.check_param_tree(
+        head_params, head_param_shapes(head, backbone_config.width, grid)
+    )
+    if problems:
+        raise ValueError("head params do not match the head config: " + "; ".join(problems))
+    if path.exists() and not (path / BUNDLE_FILE).is_file():
+        raise EncoderBundleError(
+            f"{path} exists and is not an encoder bundle; refusing to replace it. Choose a new "
+            "path or remove it first."
+        )
+    meta = {
+        "format": BUNDLE_FORMAT,
+        "version": BUNDLE_VERSION,
+        "embed_dim": head.embed_dim(),
+        "image_size": int(image_size),
+        "token_grid": list(grid),
+        "head": head.to_dict(),
+        "metadata": dict(metadata or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        vjepa2_io.save(tmp / BACKBONE_DIR, backbone_config, backbone_params)
+        head_numpy = jax.tree.map(lambda x: np.asarray(x, np.float32), head_params)
+        (tmp / HEAD_FILE).write_bytes(serialization.msgpack_serialize(head_numpy))
+        (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        if path.exists():
+            # A directory cannot be renamed over a non-empty one: move the old bundle aside so
+            # the path always holds a complete bundle (or, for an instant, none).
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.rename(path, old / "bundle")
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+@functools.lru_cache(maxsize=16)
+def jitted_embed_fn(
+    backbone_config: VJEPA2Config, head: HeadConfig, image_size: int
+) -> Callable[[Any, Any], jax.Array]:
+    """One jitted embed per architecture, shared by every bundle that has it.
+
+    Params are a jit argument, not closed-over constants (a ViT-L would otherwise be baked into
+    the compiled program), so a trained encoder and a randomly initialised one of the same
+    architecture share compiled code: one compile per distinct batch size.
+    """
+    return jax.jit(make_embed_fn(backbone_config, head, image_size))
+
+
+class EncoderBundle:
+    """A loaded encoder: frozen backbone + student head + pooling, with a jitted ``embed``.
+
+    Attributes:
+        path: where it was loaded from (None if built in memory).
+        backbone_config: backbone architecture.
+        head: head architecture and pooling.
+        image_size: backbone input side in pixels.
+        params: ``{"backbone": ..., "head": ...}`` device arrays.
+        metadata: the bundle's metadata dict.
+    """
+
+    def __init__(
+        self,
+        backbone_config: VJEPA2Config,
+        backbone_params: Any,
+        head: HeadConfig,
+        head_params: Any,
+        image_size: int,
+        metadata: Mapping[str, Any] | None = None,
+        path: Path | None = None,
+    ) -> None:
+        self.path = path
+        self.backbone_config = backbone_config
+        self.head = head
+        self.image_size = int(image_size)
+        self.metadata = dict(metadata or {})
+        self.params = jax.tree.map(jnp.asarray, {"backbone": backbone_params, "head": head_params})
+        self._embed = jitted_embed_fn(backbone_config, head, self.image_size)
+
+    @property
+    def embed_dim(self) -> int:
+        """E, the length of one frame's embedding."""
+        return self.head.embed_dim()
+
+    def embed(self, frames: Any) -> jax.Array:
+        """Embeds a batch of frames.
+
+        Args:
+            frames: ``[N, H, W, 3]`` uint8 RGB (NumPy or JAX); resized to ``image_size`` on
+                device when ``H, W`` differ.
+
+        Returns:
+            ``[N, embed_dim]`` float32 (a device array; ``np.asarray`` it on the host).
+
+        Raises:
+            ValueError: wrong dtype or shape, naming what was expected.
+        """
+        dtype = getattr(frames, "dtype", None)
+        shape = tuple(getattr(frames, "shape", ()))
+        if dtype != np.uint8:
+            raise ValueError(
+                f"frames must be uint8 RGB [N, H, W, 3], got dtype {dtype}; pass the raw "
+                "environment frames (embed normalises them itself)"
+            )
+        if len(shape) != 4 or shape[-1] != 3 or shape[0] < 1:
+            raise ValueError(
+                f"frames must be [N, H, W, 3] with N >= 1, got shape {shape}; add a batch axis "
+                "with frames[None] for a single frame"
+            )
+        return self._embed(self.params, frames)
+
+    def embed_many(self, frames: np.ndarray, chunk: int = 64) -> np.ndarray:
+        """Embeds any number of frames in fixed-size chunks (the last one zero-padded), so
+        every call has the same shape and the embed compiles once.
+
+        Args:
+            frames: ``[N, H, W, 3]`` uint8.
+            chunk: frames per call.
+
+        Returns:
+            ``[N, embed_dim]`` float32 NumPy.
+        """
+        frames = np.asarray(frames)
+        out = np.zeros((len(frames), self.embed_dim), np.float32)
+        for start in range(0, len(frames), chunk):
+            part = frames[start : start + chunk]
+            count = len(part)
+            if count < chunk:
+                pad = np.zeros((chunk - count, *part.shape[1:]), part.dtype)
+                part = np.concatenate([part, pad])
+            out[start : start + count] = np.asarray(self.embed(part))[:count]
+        return out
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no encoder bundle at {path}: the path does not exist. Create one with "
+            "`hanoiworld pretrain-encoder` (hanoiworld_jax.encoder.pretrain_encoder)"
+        )
+    if not path.is_dir():
+        raise EncoderBundleError(f"{path} is a file; an encoder bundle is a directory")
+    file = path / BUNDLE_FILE
+    try:
+        meta = json.loads(file.read_text())
+    except FileNotFoundError:
+        raise EncoderBundleError(
+            f"{path} has no {BUNDLE_FILE}: it is not an encoder bundle (was it written by "
+            "pretrain_encoder? A V-JEPA 2 backbone alone is loaded with hanoiworld_jax.vjepa2.load)"
+        ) from None
+    except ValueError as err:
+        raise EncoderBundleError(
+            f"{file} is not valid JSON ({err}); re-create the bundle"
+        ) from None
+    if not isinstance(meta, dict) or meta.get("format") != BUNDLE_FORMAT:
+        raise EncoderBundleError(f"{file} is not a {BUNDLE_FORMAT} file; re-create the bundle")
+    if meta.get("version") != BUNDLE_VERSION:
+        raise EncoderBundleError(
+            f"{file} has version {meta.get('version')!r}; this code reads version {BUNDLE_VERSION}"
+        )
+    return meta
+
+
+def load_bundle(path: str | Path) -> EncoderBundle:
+    """Loads an encoder bundle written by :func:`save_bundle` / ``pretrain_encoder``.
+
+    Args:
+        path: the bundle directory.
+
+    Returns:
+        An :class:`EncoderBundle`; ``bundle.embed(frames uint8 [N, 64, 64, 3])`` gives
+        ``float32 [N, bundle.embed_dim]``.
+
+    Raises:
+        FileNotFoundError: the path does not exist.
+        EncoderBundleError: it is not a bundle, is truncated, or its parts disagree.
+    """
+    path = Path(path)
+    meta = _read_json(path)
+    try:
+        head = HeadConfig.from_dict(meta["head"])
+        image_size = int(meta["image_size"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise EncoderBundleError(
+            f"{path / BUNDLE_FILE} holds an invalid head config: {err}"
+        ) from None
+    try:
+        backbone, backbone_params = vjepa2_io.load(path / BACKBONE_DIR)
+    except vjepa2_io.BundleError as err:
+        raise EncoderBundleError(f"bad backbone in encoder bundle {path}: {err}") from None
+    config = backbone.config
+    grid = token_grid(config, image_size)
+    if list(grid) != list(meta.get("token_grid", grid)):
+        raise EncoderBundleError(
+            f"{path}: bundle.json says token grid {meta['token_grid']} but the backbone gives "
+            f"{list(grid)} at image_size={image_size}"
+        )
+    file = path / HEAD_FILE
+    try:
+        head_params = serialization.msgpack_restore(file.read_bytes())
+    except FileNotFoundError:
+        raise EncoderBundleError(f"{file} is missing; re-create the bundle") from None
+    except Exception as err:  # msgpack raises several unrelated types on corrupt data
+        raise EncoderBundleError(
+            f"{file} is truncated or corrupt ({type(err).__name__}: {err}); re-create the bundle"
+        ) from None
+    if not isinstance(head_params, dict):
+        raise EncoderBundleError(f"{file} does not hold a parameter tree; re-create the bundle")
+    problems = vjepa2_io.check_param_tree(head_params, head_param_shapes(head, config.width, grid))
+    if problems:
+        raise EncoderBundleError(f"{file} does not match bundle.json: " + "; ".join(problems))
+    embed_dim = meta.get("embed_dim")
+    if embed_dim != head.embed_dim():
+        raise EncoderBundleError(
+            f"{path / BUNDLE_FILE}: embed_dim {embed_dim} disagrees with the head config "
+            f"({head.embed_dim()})"
+        )
+    return EncoderBundle(
+        config,
+        backbone_params,
+        head,
+        head_params,
+        image_size,
+        metadata=meta.get("metadata", {}),
+        path=path,
+    )

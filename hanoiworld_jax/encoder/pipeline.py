@@ -1,0 +1,390 @@
+"""``pretrain_encoder``: the whole encoder stage, end to end (host world).
+
+1. Frames: collect with scripted policies (or read a folder), cache as ``frames.npz``; split by
+   episode into training frames and held-out frames (probe test set, never trained on).
+2. Backbone: V-JEPA pretraining from scratch (skipped with a converted checkpoint); the EMA
+   target encoder becomes the frozen backbone, as V-JEPA evaluates its target encoder.
+3. Head: bottleneck + spatial predictor against the EMA teacher on the frozen backbone.
+4. Outputs in ``out_dir``: ``config.json``, ``meta.json``, ``metrics.jsonl``,
+   ``curves.png`` (head: L1 alignment, variance, covariance, total: the paper's appendix
+   figures), ``curves_backbone.png``, ``checkpoints/{backbone,head}`` (orbax),
+   ``probe.json`` (trained vs randomly initialised encoder) and ``bundle/``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from hanoiworld_jax.encoder.bundle import EncoderBundle, save_bundle
+from hanoiworld_jax.encoder.config import PretrainConfig, resolve_backbone_config
+from hanoiworld_jax.encoder.frames import LABEL_KEYS, FrameSet, collect_frames, load_frame_dir
+from hanoiworld_jax.encoder.probe import linear_probe
+from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
+from hanoiworld_jax.vjepa2 import io as vjepa2_io
+from hanoiworld_jax.vjepa2.model import VisionTransformer
+
+CURVE_PANELS = (
+    ("loss/align", "L1 alignment (student predictor vs teacher bottleneck)"),
+    ("loss/var", "Variance regularisation"),
+    ("loss/cov", "Covariance regularisation"),
+    ("loss/total", "Total encoder loss"),
+)
+"""Head-stage panels of curves.png: metric key and title (paper appendix figures)."""
+
+
+class MetricsLog:
+    """Appends metric rows to ``metrics.jsonl`` (one JSON object per line)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def write(self, row: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def rows(self, stage: str) -> list[dict[str, Any]]:
+        """Rows of one stage, last write wins per step (a resumed run may repeat steps)."""
+        if not self.path.exists():
+            return []
+        by_step: dict[int, dict[str, Any]] = {}
+        for line in self.path.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                if row.get("stage") == stage:
+                    by_step[int(row["step"])] = row
+        return [by_step[s] for s in sorted(by_step)]
+
+
+def plot_curves(
+    rows: list[dict[str, Any]], panels: tuple[tuple[str, str], ...], path: Path
+) -> None:
+    """One subplot per (metric, title) against the step; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless, and never opens a window from a library call
+    import matplotlib.pyplot as plt
+
+    cols = 2 if len(panels) > 1 else 1
+    rows_n = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows_n, cols, figsize=(5.5 * cols, 3.6 * rows_n), squeeze=False)
+    steps = [r["step"] for r in rows]
+    for ax, (key, title) in zip(axes.flat, panels, strict=False):
+        ax.plot(steps, [r.get(key, np.nan) for r in rows], lw=1.4)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("step")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).parent,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _meta() -> dict[str, Any]:
+    import flax
+    import optax
+
+    return {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "optax": optax.__version__,
+        "orbax": getattr(ocp, "__version__", None),
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.default_backend(),
+        "git_commit": _git_commit(),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def _frames(cfg: PretrainConfig, out: Path) -> FrameSet:
+    cache = out / "frames.npz"
+    if cfg.frame_dir is not None:
+        return load_frame_dir(cfg.frame_dir)
+    if cfg.resume and cache.exists():
+        cached = FrameSet.load(cache)
+        if len(cached) == cfg.frames:
+            return cached
+    frames = collect_frames(
+        cfg.task, cfg.frames, cfg.policies, seed=cfg.seed, progress=cfg.progress
+    )
+    frames.save(cache)
+    return frames
+
+
+def _checkpoint_manager(path: Path) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    return ocp.CheckpointManager(path.resolve(), options=options, item_names=("state", "meta"))
+
+
+def _train_stage(
+    stage: str,
+    cfg: PretrainConfig,
+    out: Path,
+    init_state: Callable[[], Any],
+    step_fn: Callable[[Any, np.ndarray], tuple[Any, dict[str, Any]]],
+    frames: np.ndarray,
+    num_steps: int,
+    batch_size: int,
+    log: MetricsLog,
+) -> Any:
+    """Generic loop: sample a batch, step, log every N, checkpoint every M (orbax).
+
+    The state comes from the stage's latest checkpoint when resuming (restored against the
+    abstract shapes of ``init_state``, so nothing is initialised or compiled for it), else from
+    ``init_state()``.
+    """
+    from tqdm.auto import tqdm
+
+    manager = _checkpoint_manager(out / "checkpoints" / stage)
+    latest = manager.latest_step() if cfg.resume else None
+    if latest is not None:
+        restored = manager.restore(
+            latest,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(jax.eval_shape(init_state)),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
+        state = restored.state
+    else:
+        state = init_state()
+    start = int(state.step)
+    stage_id = {"backbone": 0, "head": 1}[stage]
+    bar = tqdm(total=num_steps, initial=start, desc=stage, disable=not cfg.progress, unit="step")
+    t0 = time.perf_counter()
+    try:
+        for step in range(start, num_steps):
+            # Per-step host RNG from (seed, stage, step): a resumed run draws the same batches.
+            rng = np.random.default_rng((cfg.seed, stage_id, step))
+            batch = frames[rng.integers(0, len(frames), size=batch_size)]
+            state, metrics = step_fn(state, batch)
+            done = step + 1
+            if done % cfg.log_every == 0 or done == num_steps:
+                row = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                row.update(stage=stage, step=done, wall_s=round(time.perf_counter() - t0, 3))
+                log.write(row)
+                main = row.get("loss/total", row.get("loss/vjepa_l1"))
+                bar.set_postfix(loss=f"{main:.4f}")
+            if done % cfg.checkpoint_every == 0 or done == num_steps:
+                manager.save(
+                    done,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(state),
+                        meta=ocp.args.JsonSave({"stage": stage, "step": done}),
+                    ),
+                )
+            bar.update(1)
+    finally:
+        bar.close()
+        manager.wait_until_finished()
+        manager.close()
+    return state
+
+
+def _random_encoder(
+    cfg: PretrainConfig,
+    backbone_config: Any,
+    init_head: Callable[[jax.Array], Any],
+    init_backbone: Callable[[jax.Array], Any] | None,
+    key: jax.Array,
+) -> EncoderBundle:
+    """Same architecture, randomly initialised backbone and head: the probe's baseline.
+
+    Reuses the stages' (already compiled) initialisers where there are some.
+    """
+    key_backbone, key_head = jax.random.split(key)
+    if init_backbone is not None:
+        backbone_params = init_backbone(key_backbone).params["encoder"]
+    else:
+        video = np.zeros((1, 1, cfg.image_size, cfg.image_size, 3), np.float32)
+        init = jax.jit(VisionTransformer(backbone_config).init)
+        backbone_params = init(key_backbone, video)["params"]
+    head_params = init_head(key_head).params
+    return EncoderBundle(backbone_config, backbone_params, cfg.head, head_params, cfg.image_size)
+
+
+def _probe(
+    cfg: PretrainConfig,
+    trained: EncoderBundle,
+    random: EncoderBundle,
+    train: FrameSet,
+    test: FrameSet,
+) -> dict[str, Any]:
+    missing = [k for k in LABEL_KEYS if k not in train.labels or k not in test.labels]
+    if missing:
+        return {"skipped": f"frames carry no probe labels {missing} (a frame folder without them)"}
+    result: dict[str, Any] = {}
+    for name, encoder in (("trained", trained), ("random", random)):
+        t0 = time.perf_counter()
+        train_x = encoder.embed_many(train.frames)
+        test_x = encoder.embed_many(test.frames)
+        embed_s = time.perf_counter() - t0
+        scores = linear_probe(
+            train_x, train.labels, test_x, test.labels, train_episode=train.episode, seed=cfg.seed
+        )
+        scores["embed_frames_per_s"] = round((len(train) + len(test)) / embed_s, 1)
+        result[name] = scores
+    result["embed_dim"] = trained.embed_dim
+    result["held_out_episodes"] = int(len(np.unique(test.episode)))
+    return result
+
+
+def pretrain_encoder(cfg: PretrainConfig) -> Path:
+    """Runs the encoder stage end to end and writes the encoder bundle.
+
+    Args:
+        cfg: the run's configuration (see :class:`PretrainConfig`; presets in ``PRESETS``).
+
+    Returns:
+        Path of the encoder bundle (``cfg.out_dir / "bundle"``), loadable with
+        :func:`hanoiworld_jax.encoder.load_bundle`.
+    """
+    wall0 = time.perf_counter()
+    cpu0 = time.process_time()  # all threads of this process: robust to a shared machine
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    meta = _meta()
+    log = MetricsLog(out / "metrics.jsonl")
+    if not cfg.resume:
+        # A fresh run: stale rows and checkpoints would mix two runs (and orbax refuses to
+        # save a step that already exists).
+        log.path.unlink(missing_ok=True)
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)
+    timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    frames = _frames(cfg, out)
+    train, held_out = frames.split_episodes(cfg.holdout_fraction, cfg.seed)
+    if len(train) < cfg.batch_size:
+        raise ValueError(
+            f"only {len(train)} training frames after holding out {cfg.holdout_fraction:.0%} "
+            f"of the episodes, fewer than batch_size={cfg.batch_size}; give more frames"
+        )
+    timings["frames_s"] = time.perf_counter() - t0
+
+    root = jax.random.key(cfg.seed)
+    key_backbone, key_head, key_random, key_steps = jax.random.split(root, 4)
+
+    t0 = time.perf_counter()
+    init_bb = None
+    if cfg.backbone_checkpoint is not None:
+        backbone, backbone_params = vjepa2_io.load(cfg.backbone_checkpoint)
+        backbone_config = backbone.config
+        backbone_source = f"converted checkpoint {cfg.backbone_checkpoint}"
+    else:
+        backbone_config = resolve_backbone_config(cfg.backbone)
+        init_bb, step_bb = make_backbone_step(backbone_config, cfg.backbone_train, cfg.image_size)
+        if cfg.backbone_steps == 0:
+            state_bb = init_bb(key_backbone)  # the random initialisation, kept frozen
+        else:
+            # Not donated: orbax may still be reading the previous state while the next step
+            # runs, and the tiny states make donation's memory saving irrelevant on CPU.
+            jit_bb = jax.jit(step_bb)
+            key_bb_steps = jax.random.fold_in(key_steps, 0)
+            state_bb = _train_stage(
+                "backbone",
+                cfg,
+                out,
+                lambda: init_bb(key_backbone),
+                lambda s, b: jit_bb(s, b, key_bb_steps),
+                train.frames,
+                cfg.backbone_steps,
+                cfg.batch_size,
+                log,
+            )
+        # V-JEPA evaluates (and releases) its EMA target encoder, the smoother of the two.
+        backbone_params = state_bb.target
+        backbone_source = f"V-JEPA pretraining from scratch, {cfg.backbone_steps} steps"
+    timings["backbone_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    init_head, step_head = make_head_step(backbone_config, cfg.head, cfg.head_train, cfg.image_size)
+    jit_head = jax.jit(step_head)
+    key_head_steps = jax.random.fold_in(key_steps, 1)
+    state_head = _train_stage(
+        "head",
+        cfg,
+        out,
+        lambda: init_head(key_head),
+        lambda s, b: jit_head(s, backbone_params, b, key_head_steps),
+        train.frames,
+        cfg.head_steps,
+        cfg.batch_size,
+        log,
+    )
+    timings["head_s"] = time.perf_counter() - t0
+
+    plot_curves(log.rows("head"), CURVE_PANELS, out / "curves.png")
+    if cfg.backbone_checkpoint is None and cfg.backbone_steps > 0:
+        plot_curves(
+            log.rows("backbone"),
+            (
+                ("loss/vjepa_l1", "V-JEPA L1 (predictor vs layer-normed EMA target)"),
+                ("target_std", "Target token std across the batch (collapse monitor)"),
+            ),
+            out / "curves_backbone.png",
+        )
+
+    trained = EncoderBundle(
+        backbone_config, backbone_params, cfg.head, state_head.params, cfg.image_size
+    )
+    probe: dict[str, Any] = {"skipped": "probe disabled (probe=False)"}
+    if cfg.probe:
+        t0 = time.perf_counter()
+        random_encoder = _random_encoder(cfg, backbone_config, init_head, init_bb, key_random)
+        probe = _probe(cfg, trained, random_encoder, train, held_out)
+        timings["probe_s"] = time.perf_counter() - t0
+    (out / "probe.json").write_text(json.dumps(probe, indent=2) + "\n")
+
+    timings["total_s"] = time.perf_counter() - wall0
+    timings["total_cpu_s"] = time.process_time() - cpu0
+    meta["timings_s"] = {k: round(v, 1) for k, v in timings.items()}
+    meta["frames"] = {"train": len(train), "held_out": len(held_out)}
+    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return save_bundle(
+        out / "bundle",
+        backbone_config,
+        backbone_params,
+        cfg.head,
+        state_head.params,
+        cfg.image_size,
+        metadata={
+            "task": cfg.task,
+            "backbone_source": backbone_source,
+            "backbone_name": None if cfg.backbone_checkpoint else cfg.backbone,
+            "head_steps": cfg.head_steps,
+            "mask_ratio": cfg.mask_ratio,
+            "ema_tau": cfg.ema_tau,
+            "train_frames": len(train),
+            "probe": probe,
+            "seed": cfg.seed,
+        },
+    )

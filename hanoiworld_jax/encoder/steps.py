@@ -1,0 +1,294 @@
+"""Train steps of the encoder stage (device world: pure functions, explicit keys).
+
+Two factories, each returning ``(init, step)`` pure functions to be jitted by the caller:
+
+- :func:`make_backbone_step`: V-JEPA pretraining of a backbone from scratch. Per step, each
+  multi-block generator gives context/target ids; the student encoder sees only the context
+  tokens, the predictor predicts the target tokens, and the loss is the L1 to the layer-normed
+  tokens of the EMA target encoder on the full frame (``losses.jepa.vjepa_l1_loss``).
+- :func:`make_head_step`: the HanoiWorld head on the frozen backbone. The student's backbone
+  sees only the visible tokens of a random patch mask, the student bottleneck projects them, the
+  mask token Delta_y fills the masked cells and the spatial predictor predicts every token; the
+  teacher (EMA bottleneck) projects the backbone tokens of the full frame. Loss L_encoder.
+
+Steps take uint8 frames ``[B, H, W, 3]`` and preprocess them on device, and derive per-step
+randomness from ``fold_in(key, step)`` so a resumed run reproduces its masks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from hanoiworld_jax.encoder.config import BackboneTrainConfig, HeadConfig, HeadTrainConfig
+from hanoiworld_jax.encoder.embed import check_pooling, preprocess_frames, token_grid
+from hanoiworld_jax.encoder.masking import PatchMask, multiblock_mask, random_patch_mask
+from hanoiworld_jax.losses.jepa import EncoderLossScales, encoder_loss, vjepa_l1_loss
+from hanoiworld_jax.nets.jepa_head import JEPAHead, ema_update, init_teacher, teacher_tokens
+from hanoiworld_jax.vjepa2.configs import VJEPA2Config
+from hanoiworld_jax.vjepa2.model import Predictor, VisionTransformer
+
+Array = jax.Array
+Params = Any
+Metrics = dict[str, Array]
+
+
+def _optimizer(
+    lr: float, steps: int, warmup: int, weight_decay: float, clip: float
+) -> optax.GradientTransformation:
+    warmup = min(warmup, steps - 1) if steps > 1 else 0
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0 if warmup else lr,
+        peak_value=lr,
+        warmup_steps=warmup,
+        decay_steps=max(steps, warmup + 1),
+        end_value=0.01 * lr,
+    )
+    return optax.chain(
+        optax.clip_by_global_norm(clip),
+        optax.adamw(schedule, weight_decay=weight_decay),
+    )
+
+
+@flax.struct.dataclass
+class BackboneState:
+    """State of backbone pretraining (a pytree; orbax saves it as is)."""
+
+    step: Array
+    """``[]`` int32, optimizer steps taken."""
+    params: Params
+    """``{"encoder": ..., "predictor": ...}`` trained parameters."""
+    target: Params
+    """EMA target encoder parameters (same tree as ``params["encoder"]``)."""
+    opt_state: Any
+    """optax state."""
+
+
+def make_backbone_step(
+    config: VJEPA2Config, train: BackboneTrainConfig, image_size: int
+) -> tuple[Callable[[Array], BackboneState], Callable[..., tuple[BackboneState, Metrics]]]:
+    """V-JEPA pretraining step factory.
+
+    Args:
+        config: backbone (and predictor) architecture.
+        train: optimisation and masking settings.
+        image_size: input side in pixels.
+
+    Returns:
+        ``init(key) -> BackboneState`` (jitted) and
+        ``step(state, frames [B, H, W, 3] uint8, key) -> (state, metrics)`` with metrics
+        ``loss/vjepa_l1`` (mean over generators), ``loss/vjepa_l1_<i>``, ``grad_norm``, ``ema``
+        (the momentum used) and ``target_std`` (a collapse monitor: the mean over channels of
+        the per-channel std of the target tokens across the batch).
+    """
+    encoder = VisionTransformer(config)
+    predictor = Predictor(config)
+    grid = (1, *token_grid(config, image_size))  # one tubelet per frame
+    optimizer = _optimizer(
+        train.lr, train.steps, train.warmup_steps, train.weight_decay, train.grad_clip
+    )
+
+    def init(key: Array) -> BackboneState:
+        key_enc, key_pred = jax.random.split(key)
+        video = jnp.zeros((1, 1, image_size, image_size, 3), jnp.float32)
+        enc_params = encoder.init(key_enc, video)["params"]
+        ids = jnp.arange(2, dtype=jnp.int32)[None]
+        tokens = jnp.zeros((1, 1, config.width), jnp.float32)
+        pred_params = predictor.init(key_pred, tokens, ids[:, :1], ids[:, 1:], grid)["params"]
+        params = {"encoder": enc_params, "predictor": pred_params}
+        return BackboneState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            target=jax.tree.map(jnp.array, enc_params),
+            opt_state=optimizer.init(params),
+        )
+
+    def loss_fn(params: Params, target: Params, video: Array, key: Array) -> tuple[Array, Metrics]:
+        batch = video.shape[0]
+        # The target encoder is updated only by EMA: no gradient flows into it.
+        target_tokens = jax.lax.stop_gradient(encoder.apply({"params": target}, video))
+        metrics = {"target_std": jnp.mean(jnp.std(target_tokens, axis=0))}
+        losses = []
+        for index, spec in enumerate(train.mask_specs):
+            block = multiblock_mask(jax.random.fold_in(key, index), batch, grid, spec)
+            context = encoder.apply({"params": params["encoder"]}, video, block.context_ids)
+            prediction = predictor.apply(
+                {"params": params["predictor"]},
+                context,
+                block.context_ids,
+                block.target_ids,
+                grid,
+                mask_index=index,
+            )
+            targets = jnp.take_along_axis(target_tokens, block.target_ids[..., None], axis=1)
+            loss = vjepa_l1_loss(prediction, targets, normalize_target=True)
+            metrics[f"loss/vjepa_l1_{index}"] = loss
+            losses.append(loss)
+        total = jnp.mean(jnp.stack(losses))
+        metrics["loss/vjepa_l1"] = total
+        return total, metrics
+
+    def step(state: BackboneState, frames: Array, key: Array) -> tuple[BackboneState, Metrics]:
+        video = preprocess_frames(frames, image_size)
+        step_key = jax.random.fold_in(key, state.step)
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(
+            state.params, state.target, video, step_key
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        progress = jnp.minimum(state.step.astype(jnp.float32) / train.steps, 1.0)
+        momentum = train.ema_start + (train.ema_end - train.ema_start) * progress
+        target = ema_update(state.target, params["encoder"], momentum)
+        metrics = {**metrics, "grad_norm": optax.global_norm(grads), "ema": momentum}
+        new_state = BackboneState(
+            step=state.step + 1, params=params, target=target, opt_state=opt_state
+        )
+        return new_state, metrics
+
+    # init is jitted: op-by-op initialisation compiles every primitive separately and costs
+    # seconds of CPU even for a one-block ViT; one compiled program is far cheaper.
+    return jax.jit(init), step
+
+
+@flax.struct.dataclass
+class HeadState:
+    """State of the head stage (a pytree; orbax saves it as is)."""
+
+    step: Array
+    """``[]`` int32, optimizer steps taken."""
+    params: Params
+    """Student :class:`~hanoiworld_jax.nets.jepa_head.JEPAHead` parameters."""
+    teacher: Params
+    """``{"bottleneck": ...}``: the EMA teacher."""
+    opt_state: Any
+    """optax state."""
+
+
+def scatter_tokens(visible: Array, keep_ids: Array, num_tokens: int) -> Array:
+    """Places the visible tokens back on the full grid (zeros at masked positions).
+
+    Args:
+        visible: ``[B, K, C]`` tokens of the visible positions.
+        keep_ids: ``[B, K]`` int their flat positions.
+        num_tokens: N.
+
+    Returns:
+        ``[B, N, C]``.
+    """
+    batch, _, channels = visible.shape
+    full = jnp.zeros((batch, num_tokens, channels), visible.dtype)
+    return full.at[jnp.arange(batch)[:, None], keep_ids].set(visible)
+
+
+def head_loss(
+    student: Params,
+    teacher: Params,
+    full_tokens: Array,
+    visible_tokens: Array,
+    patch_mask: PatchMask,
+    grid: tuple[int, int],
+    head: HeadConfig,
+    scales: EncoderLossScales = EncoderLossScales(),
+) -> tuple[Array, Metrics]:
+    """L_encoder of the head stage from backbone tokens (pure; differentiate w.r.t. `student`).
+
+    Args:
+        student: :class:`JEPAHead` parameters.
+        teacher: ``{"bottleneck": ...}`` EMA teacher parameters (receive no gradient).
+        full_tokens: ``[B, N, C]`` frozen-backbone tokens of the full frame (teacher's view).
+        visible_tokens: ``[B, K, C]`` frozen-backbone tokens of the masked view (student's).
+        patch_mask: the mask that produced ``visible_tokens``.
+        grid: ``(h, w)`` with ``h * w = N``.
+        head: head architecture.
+        scales: L_encoder weights.
+
+    Returns:
+        ``(loss, metrics)``; metrics as :func:`~hanoiworld_jax.losses.jepa.encoder_loss` plus
+        ``embed_std`` (mean per-channel std of the student's predictions).
+    """
+    num_tokens = full_tokens.shape[1]
+    tokens = scatter_tokens(visible_tokens, patch_mask.keep_ids, num_tokens)
+    prediction = JEPAHead(head.features, head.hidden).apply(
+        {"params": student}, tokens, patch_mask.mask, grid
+    )
+    target = teacher_tokens(teacher, full_tokens, head.features)
+    loss, metrics = encoder_loss(prediction, target, patch_mask.mask, scales)
+    flat = prediction.reshape(-1, prediction.shape[-1])
+    metrics["embed_std"] = jnp.mean(jnp.std(flat, axis=0))
+    return loss, metrics
+
+
+def make_head_step(
+    backbone_config: VJEPA2Config, head: HeadConfig, train: HeadTrainConfig, image_size: int
+) -> tuple[Callable[[Array], HeadState], Callable[..., tuple[HeadState, Metrics]]]:
+    """Head stage step factory.
+
+    Args:
+        backbone_config: architecture of the frozen backbone.
+        head: head architecture.
+        train: optimisation and masking settings.
+        image_size: backbone input side in pixels.
+
+    Returns:
+        ``init(key) -> HeadState`` (jitted) and
+        ``step(state, backbone_params, frames [B, H, W, 3] uint8, key) -> (state, metrics)``.
+        The backbone parameters are an argument (frozen, never updated or differentiated).
+    """
+    backbone = VisionTransformer(backbone_config)
+    grid = token_grid(backbone_config, image_size)
+    check_pooling(head, grid)
+    num_tokens = grid[0] * grid[1]
+    jepa_head = JEPAHead(head.features, head.hidden)
+    optimizer = _optimizer(
+        train.lr, train.steps, train.warmup_steps, train.weight_decay, train.grad_clip
+    )
+
+    def init(key: Array) -> HeadState:
+        tokens = jnp.zeros((1, num_tokens, backbone_config.width), jnp.float32)
+        mask = jnp.zeros((1, num_tokens), bool)
+        params = jepa_head.init(key, tokens, mask, grid)["params"]
+        return HeadState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            teacher=init_teacher(params),
+            opt_state=optimizer.init(params),
+        )
+
+    def step(
+        state: HeadState, backbone_params: Params, frames: Array, key: Array
+    ) -> tuple[HeadState, Metrics]:
+        video = preprocess_frames(frames, image_size)
+        patch_mask = random_patch_mask(
+            jax.random.fold_in(key, state.step), video.shape[0], num_tokens, train.mask_ratio
+        )
+        # The backbone is frozen: stop_gradient makes that explicit (and prunes its backward).
+        variables = {"params": jax.lax.stop_gradient(backbone_params)}
+        full_tokens = backbone.apply(variables, video)
+        visible_tokens = backbone.apply(variables, video, patch_mask.keep_ids)
+        grads, metrics = jax.grad(head_loss, has_aux=True)(
+            state.params,
+            state.teacher,
+            full_tokens,
+            visible_tokens,
+            patch_mask,
+            grid,
+            head,
+            train.loss_scales,
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        teacher = ema_update(state.teacher, {"bottleneck": params["bottleneck"]}, train.ema_tau)
+        metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+        new_state = HeadState(
+            step=state.step + 1, params=params, teacher=teacher, opt_state=opt_state
+        )
+        return new_state, metrics
+
+    # init is jitted: op-by-op initialisation compiles every primitive separately and costs
+    # seconds of CPU even for a one-block ViT; one compiled program is far cheaper.
+    return jax.jit(init), step

@@ -1,0 +1,164 @@
+"""Preprocessing, the jitted embed, and the encoder bundle round trip and errors."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hanoiworld_jax.encoder import bundle as bundle_lib
+from hanoiworld_jax.encoder.config import DEBUG_BACKBONE, HeadConfig, HeadTrainConfig
+from hanoiworld_jax.encoder.embed import IMAGENET_MEAN, IMAGENET_STD, preprocess_frames
+from hanoiworld_jax.encoder.steps import make_head_step
+from hanoiworld_jax.vjepa2.model import VisionTransformer
+
+HEAD = HeadConfig(features=8, hidden=8, pool_grid=(2, 2))
+# One jitted initialiser each, shared by every seed (a new module instance would recompile).
+_INIT_BACKBONE = jax.jit(VisionTransformer(DEBUG_BACKBONE).init)
+_INIT_HEAD = make_head_step(DEBUG_BACKBONE, HEAD, HeadTrainConfig(steps=2), 64)[0]
+
+
+@functools.lru_cache(maxsize=2)
+def _parts(seed: int = 0):
+    """Random backbone and head params; cached: initialising compiles, which costs seconds."""
+    key_backbone, key_head = jax.random.split(jax.random.key(seed))
+    video = jnp.zeros((1, 1, 64, 64, 3))
+    backbone = _INIT_BACKBONE(key_backbone, video)["params"]
+    head = _INIT_HEAD(key_head).params
+    # A non-zero mask token so the round trip checks every head leaf.
+    head = dict(head, mask_token=jnp.linspace(-1.0, 1.0, HEAD.features))
+    return backbone, head
+
+
+def _frames(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+
+
+def test_preprocess_frames__imagenet_normalisation_hand_value():
+    frames = jnp.full((1, 64, 64, 3), 255, jnp.uint8)
+    out = preprocess_frames(frames, 64)
+    chex.assert_shape(out, (1, 1, 64, 64, 3))
+    expected = (1.0 - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)
+    np.testing.assert_allclose(out[0, 0, 3, 5], expected, rtol=1e-6)
+
+
+def test_preprocess_frames__resizes_to_backbone_input():
+    frames = jnp.zeros((2, 32, 48, 3), jnp.uint8)
+    out = preprocess_frames(frames, 64)
+    chex.assert_shape(out, (2, 1, 64, 64, 3))
+    # A constant image stays constant under bilinear resizing.
+    expected = -np.array(IMAGENET_MEAN) / np.array(IMAGENET_STD)
+    np.testing.assert_allclose(out[0, 0, 10, 10], expected, rtol=1e-5)
+
+
+@pytest.fixture
+def counting_embed(monkeypatch):
+    """Builds embed functions that raise if traced twice (fresh, not from the shared cache)."""
+    original = bundle_lib.make_embed_fn
+    monkeypatch.setattr(
+        bundle_lib,
+        "make_embed_fn",
+        lambda *a, **k: chex.assert_max_traces(original(*a, **k), n=1),
+    )
+    bundle_lib.jitted_embed_fn.cache_clear()
+    yield
+    bundle_lib.jitted_embed_fn.cache_clear()  # later tests must not get the counting one
+
+
+def test_embed__shapes_dtype_and_compiles_once(counting_embed):
+    backbone, head = _parts()
+    encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    assert encoder.embed_dim == 2 * 2 * 8
+    first = encoder.embed(_frames(4, seed=1))
+    second = encoder.embed(_frames(4, seed=2))  # same shape: no retrace
+    chex.assert_shape(first, (4, 32))
+    assert first.dtype == jnp.float32
+    assert not np.allclose(first, second)
+    # Another bundle of the same architecture (e.g. the probe's random encoder) shares the
+    # compiled function: still no second trace.
+    other_backbone, other_head = _parts(seed=1)
+    other = bundle_lib.EncoderBundle(DEBUG_BACKBONE, other_backbone, HEAD, other_head, 64)
+    assert not np.allclose(other.embed(_frames(4, seed=1)), first)
+
+
+def test_embed__rejects_float_frames_and_missing_batch_axis():
+    backbone, head = _parts()
+    encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    with pytest.raises(ValueError, match="uint8"):
+        encoder.embed(np.zeros((2, 64, 64, 3), np.float32))
+    with pytest.raises(ValueError, match="batch axis"):
+        encoder.embed(np.zeros((64, 64, 3), np.uint8))
+
+
+def test_embed_many__matches_single_calls_with_padding():
+    backbone, head = _parts()
+    encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    frames = _frames(6)
+    many = encoder.embed_many(frames, chunk=4)  # chunks of 4 and 2 (padded to 4)
+    chex.assert_shape(many, (6, 32))
+    np.testing.assert_allclose(many[2:], np.asarray(encoder.embed(frames[2:])), atol=1e-6)
+    np.testing.assert_allclose(many[:4], np.asarray(encoder.embed(frames[:4])), atol=1e-6)
+    chex.assert_shape(encoder.embed_many(frames[:3], chunk=4), (3, 32))  # padded up
+
+
+def test_bundle__round_trip_gives_identical_embeddings(tmp_path):
+    backbone, head = _parts()
+    path = bundle_lib.save_bundle(
+        tmp_path / "bundle", DEBUG_BACKBONE, backbone, HEAD, head, 64, metadata={"task": "x"}
+    )
+    before = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    loaded = bundle_lib.load_bundle(path)
+    frames = _frames(4)
+    np.testing.assert_array_equal(
+        np.asarray(loaded.embed(frames)), np.asarray(before.embed(frames))
+    )
+    assert loaded.embed_dim == 32
+    assert loaded.metadata == {"task": "x"}
+    assert loaded.head == HEAD
+    # Saving again replaces the bundle atomically (no temp dirs left behind).
+    bundle_lib.save_bundle(path, DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"]
+
+
+def test_load_bundle__missing_path_names_the_fix(tmp_path):
+    with pytest.raises(FileNotFoundError, match="pretrain-encoder"):
+        bundle_lib.load_bundle(tmp_path / "nope")
+
+
+def test_load_bundle__directory_without_bundle_json(tmp_path):
+    with pytest.raises(bundle_lib.EncoderBundleError, match="bundle.json"):
+        bundle_lib.load_bundle(tmp_path)
+
+
+def test_load_bundle__truncated_head_file(tmp_path):
+    backbone, head = _parts()
+    path = bundle_lib.save_bundle(tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    data = (path / bundle_lib.HEAD_FILE).read_bytes()
+    (path / bundle_lib.HEAD_FILE).write_bytes(data[: len(data) // 2])
+    with pytest.raises(bundle_lib.EncoderBundleError, match="truncated or corrupt"):
+        bundle_lib.load_bundle(path)
+
+
+def test_load_bundle__head_config_that_disagrees_with_params(tmp_path):
+    backbone, head = _parts()
+    path = bundle_lib.save_bundle(tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    meta = json.loads((path / bundle_lib.BUNDLE_FILE).read_text())
+    meta["head"]["features"] = 16
+    meta["embed_dim"] = 64
+    (path / bundle_lib.BUNDLE_FILE).write_text(json.dumps(meta))
+    with pytest.raises(bundle_lib.EncoderBundleError, match="does not match"):
+        bundle_lib.load_bundle(path)
+
+
+def test_save_bundle__refuses_to_replace_a_foreign_directory(tmp_path):
+    backbone, head = _parts()
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "keep.txt").write_text("x")
+    with pytest.raises(bundle_lib.EncoderBundleError, match="refusing"):
+        bundle_lib.save_bundle(tmp_path / "data", DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    assert (tmp_path / "data" / "keep.txt").exists()

@@ -1,0 +1,160 @@
+"""End to end: pretrain_encoder on a fake frame folder; training steps learn on a fixed batch."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from hanoiworld_jax.encoder import PRESETS, FrameSet, load_bundle, pretrain_encoder
+from hanoiworld_jax.encoder.config import HeadConfig
+from hanoiworld_jax.encoder.masking import random_patch_mask
+from hanoiworld_jax.encoder.steps import head_loss
+from hanoiworld_jax.nets.jepa_head import JEPAHead, ema_update, init_teacher
+
+STEPS = 12
+
+
+def fake_road_frames(n: int, seed: int) -> FrameSet:
+    """Grey road, three lanes, a red ego in its lane and a blue leader ahead (labelled)."""
+    rng = np.random.default_rng(seed)
+    lane = rng.integers(0, 3, n).astype(np.int32)
+    distance = rng.uniform(5.0, 40.0, n).astype(np.float32)
+    speed = (20.0 + 0.2 * distance + rng.normal(0, 0.5, n)).astype(np.float32)
+    frames = np.full((n, 64, 64, 3), 90, np.uint8)
+    frames[:, [21, 42], :, :] = 230  # lane markings
+    for i in range(n):
+        row = 4 + 21 * lane[i]
+        frames[i, row : row + 12, 8:18] = (220, 30, 30)
+        col = 18 + int(distance[i])
+        frames[i, row : row + 12, col : col + 10] = (30, 30, 220)
+    return FrameSet(
+        frames=frames,
+        episode=np.arange(n) // 8,
+        labels={"speed": speed, "lane": lane, "leader_distance": distance},
+    )
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("encoder_run")
+    fake_road_frames(96, seed=0).save(root / "frames" / "road.npz")
+    cfg = dataclasses.replace(
+        PRESETS["debug"],
+        frame_dir=root / "frames",
+        out_dir=root / "run",
+        backbone_steps=STEPS,
+        head_steps=STEPS,
+        checkpoint_every=STEPS // 2,
+        resume=False,
+    )
+    bundle = pretrain_encoder(cfg)
+    return cfg, bundle
+
+
+def _rows(out: Path, stage: str) -> list[dict]:
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if r["stage"] == stage]
+
+
+def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
+    cfg, bundle = run
+    out = cfg.out_dir
+    assert bundle == out / "bundle"
+    assert {p.name for p in bundle.iterdir()} == {"bundle.json", "backbone", "head.msgpack"}
+    for png in ("curves.png", "curves_backbone.png"):
+        image = iio.imread(out / png)
+        assert image.ndim == 3 and image.shape[0] > 100
+    for stage in ("backbone", "head"):
+        steps = sorted(int(p.name) for p in (out / "checkpoints" / stage).iterdir())
+        assert steps == [STEPS // 2, STEPS]  # orbax kept the last two
+        assert [r["step"] for r in _rows(out, stage)] == list(range(1, STEPS + 1))
+    assert {"loss/align", "loss/var", "loss/cov", "loss/total"} <= set(_rows(out, "head")[0])
+    probe = json.loads((out / "probe.json").read_text())
+    for name in ("trained", "random"):
+        scores = probe[name]
+        assert np.isfinite([scores["speed_r2"], scores["leader_distance_r2"]]).all()
+        assert 0.0 <= scores["lane_accuracy"] <= 1.0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["frames"]["train"] + meta["frames"]["held_out"] == 96
+    encoder = load_bundle(bundle)
+    assert encoder.embed_dim == 2 * 2 * 16
+    assert encoder.metadata["probe"] == probe
+    # embed_many pads to the probe's chunk size: reuses the probe's compiled embed.
+    embeddings = encoder.embed_many(fake_road_frames(3, seed=1).frames)
+    assert embeddings.shape == (3, 64) and np.isfinite(embeddings).all()
+
+
+def test_pretrain_encoder__both_stage_losses_fall(run):
+    cfg, _ = run
+    backbone = [r["loss/vjepa_l1"] for r in _rows(cfg.out_dir, "backbone")]
+    head = [r["loss/total"] for r in _rows(cfg.out_dir, "head")]
+    assert np.mean(backbone[-3:]) < np.mean(backbone[:3])
+    assert np.mean(head[-3:]) < np.mean(head[:3])
+
+
+def test_pretrain_encoder__resume_skips_finished_stages(run):
+    cfg, _ = run
+    before = (cfg.out_dir / "metrics.jsonl").read_text()
+    bundle = pretrain_encoder(dataclasses.replace(cfg, resume=True, probe=False))
+    assert (cfg.out_dir / "metrics.jsonl").read_text() == before  # no step re-run
+    assert load_bundle(bundle).embed_dim == 64
+
+
+def test_head_loss__falls_on_a_fixed_batch():
+    # Fixed backbone tokens (a smooth random field, so neighbours predict masked cells) and a
+    # fixed mask: L_encoder of the student head must fall under Adam with the EMA teacher.
+    head = HeadConfig(features=16, hidden=16, pool_grid=(2, 2))
+    key_tokens, key_mask, key_init = jax.random.split(jax.random.key(0), 3)
+    coarse = jax.random.normal(key_tokens, (4, 2, 2, 32))
+    tokens = jax.image.resize(coarse, (4, 8, 8, 32), "bilinear").reshape(4, 64, 32)
+    patch_mask = random_patch_mask(key_mask, 4, 64, 0.5)
+    visible = jnp.take_along_axis(tokens, patch_mask.keep_ids[..., None], axis=1)
+    init = jax.jit(JEPAHead(16, 16).init, static_argnums=3)
+    params = init(key_init, tokens, patch_mask.mask, (8, 8))["params"]
+    teacher = init_teacher(params)
+    optimizer = optax.adam(3e-3)
+
+    @jax.jit
+    def update(params, teacher, opt_state):
+        grads, metrics = jax.grad(head_loss, has_aux=True)(
+            params, teacher, tokens, visible, patch_mask, (8, 8), head
+        )
+        updates, opt_state = optimizer.update(grads, opt_state)
+        params = optax.apply_updates(params, updates)
+        teacher = ema_update(teacher, {"bottleneck": params["bottleneck"]}, 0.996)
+        return params, teacher, opt_state, metrics
+
+    opt_state = optimizer.init(params)
+    totals, variances = [], []
+    for _ in range(40):
+        params, teacher, opt_state, metrics = update(params, teacher, opt_state)
+        totals.append(float(metrics["loss/total"]))
+        variances.append(float(metrics["loss/var"]))
+    assert np.mean(totals[-5:]) < 0.8 * np.mean(totals[:5])
+    assert variances[-1] < variances[0]  # the variance hinge pushes embeddings apart
+
+
+def test_encoder_device_modules__import_no_host_libraries():
+    code = (
+        "import sys\n"
+        "import hanoiworld_jax.encoder.masking, hanoiworld_jax.encoder.steps\n"
+        "import hanoiworld_jax.encoder.embed, hanoiworld_jax.nets.jepa_head\n"
+        "import hanoiworld_jax.losses.jepa\n"
+        "bad = [m for m in ('gymnasium', 'highway_env', 'pygame', 'torch') if m in sys.modules]\n"
+        "print(','.join(bad))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == ""

@@ -1,0 +1,64 @@
+"""Ridge-regression linear probe."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hanoiworld_jax.encoder import probe
+
+
+def test_r2_score__hand_value():
+    # SSE = 1, SST around mean 2 = 2 -> 1 - 1/2.
+    y = np.array([1.0, 2.0, 3.0])
+    assert probe.r2_score(y, np.array([1.0, 2.0, 2.0])) == pytest.approx(0.5)
+    assert probe.r2_score(y, np.full(3, 2.0)) == pytest.approx(0.0)
+
+
+def test_ridge_path__small_lambda_matches_least_squares_primal_and_dual():
+    rng = np.random.default_rng(0)
+    for n, d in ((50, 4), (6, 10)):  # primal (n >= D) and dual (n < D) forms
+        x = rng.normal(size=(n, d))
+        y = rng.normal(size=(n, 2))
+        path = probe.RidgePath(x, y)
+        xs = (x - x.mean(0)) / x.std(0)
+        lam = 0.7
+        expected = np.linalg.solve(xs.T @ xs + lam * np.eye(d), xs.T @ (y - y.mean(0)))
+        np.testing.assert_allclose(path.weights(lam), expected, rtol=1e-6, atol=1e-9)
+
+
+def _labels(x: np.ndarray) -> dict[str, np.ndarray]:
+    return {
+        "speed": 20.0 + 3.0 * x[:, 0] - x[:, 1],
+        "leader_distance": 10.0 + 2.0 * x[:, 2],
+        "lane": np.digitize(x[:, 3], [-0.5, 0.5]).astype(np.int32),
+    }
+
+
+def test_linear_probe__recovers_linear_labels_on_held_out_frames():
+    rng = np.random.default_rng(1)
+    x_train = rng.normal(size=(400, 8))
+    x_test = rng.normal(size=(100, 8))
+    episode = np.repeat(np.arange(40), 10)
+    result = probe.linear_probe(x_train, _labels(x_train), x_test, _labels(x_test), episode)
+    assert result["speed_r2"] > 0.99
+    assert result["leader_distance_r2"] > 0.99
+    # Thresholds of one feature are close to linearly separable by the one-hot ridge.
+    assert result["lane_accuracy"] > 0.8 > result["lane_majority_accuracy"]
+    assert result["n_train"] == 400 and result["n_test"] == 100
+    assert set(result["lambda"]) == {"speed", "leader_distance", "lane"}
+
+
+def test_linear_probe__noise_features_score_near_zero():
+    rng = np.random.default_rng(2)
+    x_train, x_test = rng.normal(size=(300, 8)), rng.normal(size=(100, 8))
+    labels_train = _labels(rng.normal(size=(300, 8)))
+    labels_test = _labels(rng.normal(size=(100, 8)))
+    result = probe.linear_probe(x_train, labels_train, x_test, labels_test)
+    assert result["speed_r2"] < 0.1
+
+
+def test_linear_probe__missing_labels_are_named():
+    x = np.zeros((10, 2))
+    with pytest.raises(ValueError, match="lane"):
+        probe.linear_probe(x, {"speed": np.zeros(10)}, x, {"speed": np.zeros(10)})
