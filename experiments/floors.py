@@ -1,4 +1,4 @@
-"""The scripted floors: every scripted policy on every task, through `hanoiworld evaluate`'s harness.
+"""The scripted floors: every scripted policy on every task, through the evaluation harness.
 
     python experiments/floors.py --out docs/floors --workers 2
 
@@ -30,8 +30,9 @@ POLICIES = ("random", "idle", "slower", "safe")
 def run_cell(task: str, policy: str, episodes: int, out: str) -> dict:
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
-    cfg = EvalConfig(task=task, policy=policy, episodes=episodes, seed=0, out=Path(out),
-                     render=False)
+    cfg = EvalConfig(
+        task=task, policy=policy, episodes=episodes, seed=0, out=Path(out), render=False
+    )
     return run_evaluation(cfg)
 
 
@@ -48,8 +49,9 @@ def main() -> None:
     start = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         futures = {
-            (t, p): pool.submit(run_cell, t, p, args.episodes or TASK_EPISODES[t],
-                                str(args.out / f"{t}_{p}"))
+            (t, p): pool.submit(
+                run_cell, t, p, args.episodes or TASK_EPISODES[t], str(args.out / f"{t}_{p}")
+            )
             for t, p in cells
         }
         summaries = {}

@@ -1,4 +1,4 @@
-"""The ``hanoiworld`` command (host). Each subcommand parses a config and calls one library function.
+"""The ``hanoiworld`` command (host): each subcommand parses a config and calls a library function.
 
 Bad input (an unknown task or policy, a bad config value, a missing file, a wrong checkpoint) ends
 with a one-line ``error: ...`` naming the problem and exit status 2, not a stack trace.
@@ -6,8 +6,10 @@ with a one-line ``error: ...`` naming the problem and exit status 2, not a stack
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import tyro
@@ -43,10 +45,67 @@ def evaluate(cfg: EvalConfig) -> int:
     return 0
 
 
+@dataclasses.dataclass(frozen=True)
+class ConvertConfig:
+    """Convert a V-JEPA 2 checkpoint (official .pt, transformers directory or .safetensors) to
+    Flax parameters + config that `hanoiworld_jax.vjepa2.load(OUT)` reads."""
+
+    src: tyro.conf.Positional[Path]
+    """Source checkpoint: an official V-JEPA 2 .pt, a transformers VJEPA2Model directory, or a
+    .safetensors file."""
+    out: tyro.conf.Positional[Path]
+    """Output directory (replaced atomically)."""
+    checkpoint_key: str = "target_encoder"
+    """Entry of an official .pt that holds the encoder (the EMA `target_encoder` by default)."""
+    num_heads: int | None = None
+    """Attention heads, when neither a config.json nor the released sizes give them."""
+
+
+def convert(cfg: ConvertConfig) -> int:
+    """Runs ``hanoiworld convert-vjepa2``."""
+    from hanoiworld_jax.vjepa2.convert import convert_main
+
+    return convert_main(
+        cfg.src, cfg.out, checkpoint_key=cfg.checkpoint_key, num_heads=cfg.num_heads
+    )
+
+
+def pretrain(cfg: Any) -> int:
+    """Runs ``hanoiworld pretrain-encoder`` and prints where the bundle is."""
+    from hanoiworld_jax.encoder import pretrain_encoder
+
+    bundle = pretrain_encoder(cfg)
+    print(f"encoder bundle written to {bundle}")
+    return 0
+
+
+def train(cfg: Any) -> int:
+    """Runs ``hanoiworld train`` and prints the evaluation table."""
+    from hanoiworld_jax.evaluation import markdown_table
+    from hanoiworld_jax.training import NonFiniteLossError
+    from hanoiworld_jax.training import train as run_training
+
+    try:
+        summary = run_training(cfg)
+    except NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    print(markdown_table([(cfg.task, summary["policy"], summary)]), end="")
+    print(f"run directory: {cfg.out_dir} (report.md, curves, checkpoints)")
+    return 0
+
+
 def _commands() -> dict[str, tuple[type, Callable[[Any], int]]]:
     """Subcommand name -> (config dataclass, runner)."""
-    commands: dict[str, tuple[type, Callable[[Any], int]]] = {"evaluate": (EvalConfig, evaluate)}
-    return commands
+    from hanoiworld_jax.encoder.config import PretrainConfig
+    from hanoiworld_jax.training import TrainConfig
+
+    return {
+        "train": (TrainConfig, train),
+        "evaluate": (EvalConfig, evaluate),
+        "pretrain-encoder": (PretrainConfig, pretrain),
+        "convert-vjepa2": (ConvertConfig, convert),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -117,13 +117,13 @@ def run_meta() -> dict[str, Any]:
             versions[name] = getattr(module, "__version__", "?")
         except ImportError:
             continue
-    try:
-        import highway_env  # noqa: F401
-        from importlib.metadata import version
+    from importlib.metadata import PackageNotFoundError, version
 
-        versions["highway-env"] = version("highway-env")
-    except Exception:  # the metadata lookup is best-effort
-        pass
+    for dist in ("highway-env", "orbax-checkpoint"):
+        try:
+            versions[dist] = version(dist)
+        except PackageNotFoundError:
+            continue
     devices = jax.devices()
     return {
         "versions": versions,

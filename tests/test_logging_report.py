@@ -61,6 +61,7 @@ def test_smooth__trailing_mean_by_hand():
 def test_plots__write_pngs(tmp_path):
     records = [{"step": i, "loss/a": 1.0 / (i + 1)} for i in range(10)]
     grid = plot_metric_grid(records, ["loss/a", "loss/missing"], tmp_path / "g.png", window=3)
-    curve = plot_returns({"agent": (list(range(10)), list(range(10)))}, tmp_path / "r.png",
-                         references={"idle": 3.0})
+    curve = plot_returns(
+        {"agent": (list(range(10)), list(range(10)))}, tmp_path / "r.png", references={"idle": 3.0}
+    )
     assert grid.stat().st_size > 1000 and curve.stat().st_size > 1000

@@ -1,0 +1,80 @@
+"""The end-of-run report of ``hanoiworld train`` (host): curves, evaluation table, video.
+
+Writes into the run directory:
+
+- ``world_model_losses.png``: continue, dynamics, KL, model, representation and reward losses
+  (the paper's appendix figures), plus the embedding decoder loss;
+- ``actor_critic.png``: actor, critic and slow-critic losses, entropy, return scale;
+- ``returns.png``: training episode returns against env steps;
+- ``report.md``: the evaluation table (mean ± std over held-out episodes) and the file list.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hanoiworld_jax.evaluation import markdown_table
+from hanoiworld_jax.logging import read_metrics
+from hanoiworld_jax.report import plot_metric_grid, plot_returns
+
+WORLD_MODEL_CURVES = {
+    "loss/continuation": "continue loss",
+    "loss/dynamics": "dynamics loss",
+    "loss/kl": "KL(q || p)",
+    "loss/model": "model loss",
+    "loss/representation": "representation loss",
+    "loss/reward": "reward loss",
+    "loss/decoder": "embedding decoder loss",
+}
+"""Metric key -> panel title of the world-model figure."""
+
+
+def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
+    """Writes the figures and ``report.md``; returns the report path."""
+    run_dir = Path(run_dir)
+    metrics_path = run_dir / "metrics.jsonl"
+    train = read_metrics(metrics_path, kind="train") if metrics_path.exists() else []
+    episodes = read_metrics(metrics_path, kind="episode") if metrics_path.exists() else []
+    window = max(1, len(train) // 30)
+    plot_metric_grid(
+        train,
+        list(WORLD_MODEL_CURVES),
+        run_dir / "world_model_losses.png",
+        titles=WORLD_MODEL_CURVES,
+        suptitle=f"world model ({summary.get('task', '')})",
+        window=window,
+    )
+    ac_keys = sorted(
+        {
+            k
+            for r in train
+            for k in r
+            if k.startswith(("actor/", "critic/", "loss/actor", "loss/critic", "loss/slow_critic"))
+        }
+    )
+    if ac_keys:
+        plot_metric_grid(
+            train, ac_keys[:9], run_dir / "actor_critic.png", window=window, suptitle="actor-critic"
+        )
+    xs = [r["step"] for r in episodes if r.get("return") is not None]
+    ys = [r["return"] for r in episodes if r.get("return") is not None]
+    plot_returns(
+        {"training episodes": (xs, ys)}, run_dir / "returns.png", window=max(1, len(ys) // 20)
+    )
+    videos = sorted((run_dir / "eval").glob("episode_*")) if (run_dir / "eval").exists() else []
+    lines = [
+        f"# Run report: {run_dir.name}",
+        "",
+        f"Evaluation: {summary['episodes']} held-out episodes, seeds {summary['first_seed']}"
+        f"..{summary['first_seed'] + summary['episodes'] - 1}, greedy policy, reward mode "
+        f"`{summary['reward_mode']}` (both returns shown).",
+        "",
+        markdown_table([(summary["task"], summary["policy"], summary)]),
+        "Figures: `world_model_losses.png`, `actor_critic.png`, `returns.png`.",
+        "Video: " + (", ".join(f"`eval/{v.name}`" for v in videos) if videos else "none") + ".",
+        "",
+    ]
+    path = run_dir / "report.md"
+    path.write_text("\n".join(lines))
+    return path

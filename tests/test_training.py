@@ -1,0 +1,136 @@
+"""The `hanoiworld train` loop end to end at the debug size: run directory, resume, Ctrl-C, NaN."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from hanoiworld_jax.encoder import PRESETS, pretrain_encoder
+from hanoiworld_jax.logging import read_metrics
+from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("encoder")
+    cfg = dataclasses.replace(PRESETS["debug"], task="highway-fast", out_dir=out, probe=False)
+    return pretrain_encoder(cfg)
+
+
+def debug_config(run_dir, bundle, **kwargs) -> TrainConfig:
+    defaults = dict(
+        preset="debug",
+        task="highway-fast",
+        encoder=bundle,
+        run_dir=run_dir,
+        env_steps=60,
+        warmup_steps=20,
+        eval_episodes=1,
+        progress=False,
+    )
+    defaults.update(kwargs)
+    return TrainConfig(**defaults)
+
+
+def test_train__debug_run_writes_the_whole_run_directory(tmp_path, bundle):
+    run_dir = tmp_path / "run"
+    summary = train(debug_config(run_dir, bundle))
+    for name in (
+        "config.json",
+        "meta.json",
+        "metrics.jsonl",
+        "replay.npz",
+        "report.md",
+        "world_model_losses.png",
+        "returns.png",
+        "timings.json",
+        "eval/summary.json",
+        "eval/episode_000.mp4",
+    ):
+        assert (run_dir / name).exists(), name
+    assert summary["episodes"] == 1 and summary["first_seed"] == 100_000
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert "jax" in meta["versions"]
+    train_records = read_metrics(run_dir / "metrics.jsonl", kind="train")
+    # 40 post-warm-up env steps at 8 replayed steps per env step, B2 x T8 per update: 20 updates.
+    assert [r["step"] for r in train_records] == list(range(1, 21))
+    for key in (
+        "loss/model",
+        "loss/dynamics",
+        "loss/representation",
+        "loss/reward",
+        "loss/continuation",
+        "loss/kl",
+    ):
+        assert train_records[-1][key] is not None, key
+    timings = json.loads((run_dir / "timings.json").read_text())
+    assert timings["updates"] == 20 and timings["env_steps"] == 60
+    assert (run_dir / "checkpoints" / "20").exists()
+
+
+def test_train__refuses_to_overwrite_a_run_without_resume(tmp_path, bundle):
+    run_dir = tmp_path / "run"
+    train(debug_config(run_dir, bundle, env_steps=30))
+    with pytest.raises(ValueError, match="--resume"):
+        train(debug_config(run_dir, bundle, env_steps=30))
+
+
+def test_train__resume_continues_counters_and_replay(tmp_path, bundle):
+    run_dir = tmp_path / "run"
+    train(debug_config(run_dir, bundle, env_steps=40))
+    first = json.loads((run_dir / "timings.json").read_text())
+    train(debug_config(run_dir, bundle, env_steps=60, resume=True))
+    second = json.loads((run_dir / "timings.json").read_text())
+    assert first["updates"] == 10 and second["updates"] == 20
+    assert second["env_steps"] == 60
+    steps = [r["step"] for r in read_metrics(run_dir / "metrics.jsonl", kind="train")]
+    assert steps == list(range(1, 21))  # no update lost or repeated
+
+
+def test_train__ctrl_c_saves_a_checkpoint_first(tmp_path, bundle, monkeypatch):
+    from hanoiworld_jax.envs.collector import Collector
+
+    real_collect = Collector.collect
+    calls = {"n": 0}
+
+    def collect_then_interrupt(self, policy, num_steps):
+        calls["n"] += 1
+        if calls["n"] == 5:  # after warm-up and some updates
+            raise KeyboardInterrupt
+        return real_collect(self, policy, num_steps)
+
+    monkeypatch.setattr(Collector, "collect", collect_then_interrupt)
+    run_dir = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train(debug_config(run_dir, bundle, env_steps=100, checkpoint_every=1000))
+    steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [10]  # no periodic save; 40 env steps, 20 after warm-up: 10 updates
+
+
+def test_train__non_finite_loss_stops_naming_it_and_keeps_last_checkpoint(
+    tmp_path, bundle, monkeypatch
+):
+    from hanoiworld_jax.agents import world_model_agent
+
+    real_make = world_model_agent.make_train_step
+
+    def poisoned_make_train_step(agent, **kwargs):
+        step = real_make(agent, **kwargs)
+
+        def poisoned(state, batch, key):
+            state, metrics = step(state, batch, key)
+            if int(state.step) > 6:
+                metrics = dict(metrics, finite=False)
+                metrics["loss/reward"] = float("nan")
+            return state, metrics
+
+        return poisoned
+
+    monkeypatch.setattr(world_model_agent, "make_train_step", poisoned_make_train_step)
+    run_dir = tmp_path / "run"
+    with pytest.raises(NonFiniteLossError, match="loss/reward"):
+        train(debug_config(run_dir, bundle, env_steps=100, checkpoint_every=5))
+    steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [5]
