@@ -18,9 +18,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from hanoiworld_jax.atomic import atomic_directory
 from hanoiworld_jax.encoder.config import HeadConfig
 from hanoiworld_jax.encoder.embed import make_embed_fn, token_grid
 from hanoiworld_jax.nets.jepa_head import JEPAHead
@@ -107,24 +105,11 @@ def save_bundle(
         "metadata": dict(metadata or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_directory(path) as tmp:
         vjepa2_io.save(tmp / BACKBONE_DIR, backbone_config, backbone_params)
         head_numpy = jax.tree.map(lambda x: np.asarray(x, np.float32), head_params)
         (tmp / HEAD_FILE).write_bytes(serialization.msgpack_serialize(head_numpy))
         (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-        if path.exists():
-            # A directory cannot be renamed over a non-empty one: move the old bundle aside so
-            # the path always holds a complete bundle (or, for an instant, none).
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-            os.rename(path, old / "bundle")
-            os.rename(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 

@@ -175,7 +175,8 @@ class HeadTrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
-    """``hanoiworld pretrain-encoder``: frames -> backbone pretraining -> head -> bundle + probe."""
+    """The HanoiWorld encoder stage: collect frames, JEPA-pretrain a backbone, train the bottleneck
+    and spatial predictor against an EMA teacher, write the bundle, curves and a linear probe."""
 
     task: str = "highway-fast"
     """Task whose frames train the encoder (a key of hanoiworld_jax.envs.TASKS)."""

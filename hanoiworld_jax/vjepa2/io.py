@@ -15,9 +15,6 @@ leaves a half-written OUT; an existing bundle at OUT is replaced, anything else 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -27,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from hanoiworld_jax.atomic import atomic_directory
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 from hanoiworld_jax.vjepa2.model import (
     Predictor,
@@ -162,27 +160,13 @@ def save(
         ),
         "metadata": dict(metadata or {}),
     }
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_directory(path) as tmp:
         (tmp / ENCODER_FILE).write_bytes(serialization.msgpack_serialize(_to_numpy(params)))
         if predictor_params is not None:
             (tmp / PREDICTOR_FILE).write_bytes(
                 serialization.msgpack_serialize(_to_numpy(predictor_params))
             )
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-        if path.exists():
-            # Directories cannot be renamed over non-empty ones: move the old bundle aside
-            # first, so OUT is at every moment either the old or the new complete bundle
-            # (or briefly absent).
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-            os.rename(path, old / "bundle")
-            os.rename(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 
