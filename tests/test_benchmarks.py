@@ -1,0 +1,217 @@
+"""Smoke test of the benchmark suite: every benchmark runs once at tiny sizes and prints JSON.
+
+One subprocess runs ``python -m benchmarks.run_all --smoke --in-process``: every benchmark's
+``main`` with ``--smoke`` (one timed iteration, debug sizes), in one interpreter.
+Two settings keep it short, and neither skips any code path of the benchmarks: XLA's backend
+optimisation is turned off (``--xla_backend_optimization_level=0``: compiling is most of a
+smoke run's time, and smoke numbers mean nothing anyway), and a fresh persistent compilation
+cache lets identical programs (the debug train step of ``bench_train_step`` and of the training
+loop, the act function, the embed) compile once. Only the lines' form is checked, never a number.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import common
+
+ROOT = Path(__file__).resolve().parent.parent
+
+EXPECTED_NAMES = {
+    # --smoke runs the full step only; the other parts are traced below (compiles cost 5-15 s).
+    "train_step": {"train_step/full"},
+    "encoder": {"encoder/vjepa2", "encoder/embed"},
+    "collect": {"collect/collector"},
+    "replay": {"replay/insert", "replay/sample", "replay/sample_to_device"},
+    "train_loop": {"train_loop/debug"},
+}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("benchmarks")
+    out = tmp / "results.jsonl"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flags}".strip()
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp / "jax_cache")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # One process, benchmarks in order (train_step before train_loop, so the loop's identical
+    # debug step comes from the cache). Two concurrent JAX processes were slower on 2 cores.
+    result = subprocess.run(
+        [sys.executable, "-m", "benchmarks.run_all", "--smoke", "--in-process", "--out", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    lines = common.read_lines(out) if out.exists() else []
+    return SimpleNamespace(result=result, lines=lines)
+
+
+@pytest.mark.slow
+def test_benchmarks__smoke_run_succeeds(smoke_run):
+    assert smoke_run.result.returncode == 0, smoke_run.result.stderr[-4000:]
+
+
+@pytest.mark.slow
+def test_benchmarks__stdout_is_the_results_file(smoke_run):
+    stdout = smoke_run.result.stdout
+    printed = [json.loads(line) for line in stdout.splitlines() if line[:1] == "{"]
+    assert printed == smoke_run.lines
+    assert printed, "no JSON lines printed"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bench", sorted(EXPECTED_NAMES))
+def test_benchmarks__lines_have_required_fields(smoke_run, bench):
+    lines = [r for r in smoke_run.lines if r["name"].split("/")[0] == bench]
+    assert {r["name"] for r in lines} == EXPECTED_NAMES[bench]
+    for r in lines:
+        missing = [key for key in common.REQUIRED_FIELDS if key not in r]
+        assert not missing, (r["name"], missing)
+        assert isinstance(r["config"], dict)
+        assert r["jax_version"] == jax.__version__
+        assert r["cpu_count"] >= 1 and r["affinity_cores"] >= 1
+        assert isinstance(r["load_avg"], list) and r["date"]
+        if r.get("skipped"):
+            assert isinstance(r["skipped"], str) and r["median_s"] is None
+            continue
+        assert r["median_s"] > 0 and r["iqr_s"] >= 0, r["name"]
+        assert r["throughput"] > 0 and r["throughput_unit"], r["name"]
+        assert r["matmul_peak_flops_per_s"] > 0
+        if r["flops"] is not None:
+            assert r["flops"] > 0
+            assert r["achieved_flops_per_s"] > 0 and r["peak_fraction"] > 0
+
+
+@pytest.mark.slow
+def test_benchmarks__jitted_lines_carry_compile_and_flops(smoke_run):
+    jitted = [
+        r
+        for r in smoke_run.lines
+        if r["name"].startswith(("train_step/", "encoder/", "train_loop/")) and not r.get("skipped")
+    ]
+    assert jitted
+    for r in jitted:
+        assert r["compile_s"] > 0, r["name"]
+        assert r["flops"] > 0 and r["flops_jaxpr"] > 0, r["name"]
+
+
+@pytest.mark.slow
+def test_benchmarks__train_loop_reports_shares(smoke_run):
+    (line,) = [r for r in smoke_run.lines if r["name"] == "train_loop/debug"]
+    assert line["updates"] >= 1 and line["env_steps"] >= 1
+    shares = sum(line[f"share_{k}"] for k in ("train", "collect", "sample", "checkpoint"))
+    assert shares == pytest.approx(1.0, abs=1e-6)
+    assert 0 < line["learner_step_share"] <= 1
+
+
+def _debug_agent():
+    from benchmarks import bench_train_step as bench
+    from hanoiworld_jax.agents import world_model_agent as wma
+    from hanoiworld_jax.agents.config import agent_config
+    from hanoiworld_jax.agents.hanoiworld import make_agent
+
+    agent = make_agent(agent_config("debug"), 64, bench.ACTION_SPEC)
+    state = jax.eval_shape(functools.partial(wma.init_state, agent), jax.random.PRNGKey(0))
+    return bench, wma, agent, state
+
+
+def test_bench_train_step__part_wrappers_trace():
+    bench, _, agent, state = _debug_agent()
+    batch = bench.synthetic_batch(2, 8, embed_dim=64)
+    key = jax.random.PRNGKey(1)
+    world_model, _, metrics, post = jax.eval_shape(
+        bench.world_model_update(agent), state, batch, key
+    )
+    assert post["deter"].shape[:2] == (2, 8) and metrics
+    out = jax.eval_shape(
+        bench.actor_critic_update(agent), state, world_model, post, batch["is_terminal"], key
+    )
+    assert len(out) == 5
+    starts = jax.eval_shape(bench.flat_starts, post)
+    feat, _ = jax.eval_shape(
+        bench.imagine_rollout(agent), world_model, state.params["actor"], starts, key
+    )
+    assert feat.shape[:2] == (agent.cfg.actor_critic.horizon + 1, 16)
+
+
+def test_bench_train_step__dreamerv3_step_traces():
+    pytest.importorskip("hanoiworld_jax.agents.dreamerv3")
+    bench, wma, _, _ = _debug_agent()
+    from hanoiworld_jax.agents.config import agent_config
+
+    agent, batch, config = bench.dreamerv3_setup("debug", agent_config("debug"))
+    state = jax.eval_shape(functools.partial(wma.init_state, agent), jax.random.PRNGKey(0))
+    new_state, metrics = jax.eval_shape(
+        wma.make_train_step(agent), state, batch, jax.random.PRNGKey(1)
+    )
+    assert "finite" in metrics and config["frame_shape"] == [64, 64, 3]
+
+
+def test_synthetic_batch__flags_are_consistent():
+    from benchmarks.bench_train_step import synthetic_batch
+
+    batch = synthetic_batch(4, 32, embed_dim=8, seed=3)
+    assert batch["is_first"][:, 0].all()
+    assert not (batch["is_terminal"] & ~batch["is_last"]).any()
+    assert (batch["is_last"][:, :-1] == batch["is_first"][:, 1:]).all()
+    assert batch["embed"].shape == (4, 32, 8) and batch["action"].dtype == np.int32
+
+
+def test_cost_flops__handles_dict_list_and_none():
+    class Fake:
+        def __init__(self, value):
+            self.value = value
+
+        def cost_analysis(self):
+            return self.value
+
+    assert common.cost_flops(Fake({"flops": 10.0})) == 10.0
+    assert common.cost_flops(Fake([{"flops": 3.0}, {"flops": 4.0}])) == 7.0
+    assert common.cost_flops(Fake(None)) is None
+    assert common.cost_flops(Fake({"bytes accessed": 1.0})) is None
+
+
+def test_jaxpr_flops__counts_scan_bodies_times_length():
+    def f(x, w):
+        def body(c, _):
+            return jnp.tanh(c @ w), None
+
+        return jax.lax.scan(body, x, None, length=10)[0] @ w
+
+    x = jnp.ones((4, 8))
+    w = jnp.ones((8, 8))
+    one = 2 * 4 * 8 * 8
+    assert common.jaxpr_flops(jax.make_jaxpr(jax.jit(f))(x, w)) == 11 * one
+
+
+def test_record__derives_throughput_and_peak_fraction():
+    line = common.record(
+        "x", {"a": 1}, {"median_s": 2.0, "iqr_s": 0.1, "flops": 8.0}, items=4, unit="u/s", peak=2.0
+    )
+    assert line["throughput"] == 2.0
+    assert line["achieved_flops_per_s"] == 4.0 and line["peak_fraction"] == 2.0
+    assert all(key in line for key in common.REQUIRED_FIELDS)
+    assert "| x |" in common.markdown_table([line])
+
+
+def test_benchmarks__are_never_collected_by_pytest():
+    names = [p.name for p in (ROOT / "benchmarks").glob("*.py")]
+    assert names and not [n for n in names if n.startswith("test_") or n.endswith("_test.py")]
