@@ -35,8 +35,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-AGENTS = ("hanoiworld",)
-"""Agents ``hanoiworld train --agent`` knows."""
+AGENTS = ("hanoiworld", "dreamerv3")
+"""Agents ``hanoiworld train --agent`` knows: HanoiWorld (frozen-encoder embeddings) and the
+DreamerV3 pixel baseline (same RSSM and actor-critic, CNN encoder/decoder on the frames)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,8 +118,8 @@ RUN_PRESETS: dict[str, RunPreset] = {
 class TrainConfig:
     """Train an agent end to end: encoder bundle, warm-up, collect/train, evaluate, report."""
 
-    agent: Literal["hanoiworld"] = "hanoiworld"
-    """Agent to train."""
+    agent: Literal["hanoiworld", "dreamerv3"] = "hanoiworld"
+    """Agent to train: hanoiworld (frozen JEPA encoder) or dreamerv3 (pixel reconstruction)."""
     task: str = "highway-fast"
     """Task: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast."""
     preset: Literal["debug", "quick", "paper"] = "quick"
@@ -176,6 +177,8 @@ class TrainConfig:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir: the run directory to continue")
+        if self.encoder is not None and self.agent != "hanoiworld":
+            raise ValueError(f"--encoder is for the hanoiworld agent; {self.agent} reads pixels")
         if self.encoder is not None and not Path(self.encoder).exists():
             raise FileNotFoundError(
                 f"encoder bundle {self.encoder} does not exist; train one with "
@@ -254,13 +257,65 @@ def make_action_spec(task: str, action: str):
     return ActionSpec(discrete=True, size=5) if action == "discrete" else ActionSpec(False, 2)
 
 
-def build_agent(cfg: TrainConfig, embed_dim: int):
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """What an agent reads, what replay stores, and how frames become it (host side)."""
+
+    key: str
+    """Batch key of the observation: "embed" (HanoiWorld) or "frame" (DreamerV3)."""
+    spec: tuple[tuple[int, ...], Any]
+    """Replay shape and dtype of one step's observation."""
+    encode: Any
+    """The collector's ``frames [N, 64, 64, 3] -> [N, E]`` (the frozen encoder), or None."""
+    bundle_path: str | None
+    """The encoder bundle (HanoiWorld), recorded in config.json."""
+
+    def frames_to_obs(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 frames [N, 64, 64, 3] -> what the act function reads (as replay holds it)."""
+        if self.encode is None:
+            return frames
+        # Round to float16 as replay stores it, so acting sees what the world model learned on.
+        return np.asarray(self.encode(frames), np.float16).astype(np.float32)
+
+    def policy_obs(self, collected: np.ndarray) -> np.ndarray:
+        """The collector's policy input (encode's output, or frames) -> act function input."""
+        if self.encode is None:
+            return collected
+        return np.asarray(collected, np.float16).astype(np.float32)
+
+    def to_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Replayed float16 embeddings become float32; pixel frames stay uint8 (scaled on
+        device, a quarter of the transfer)."""
+        if self.key == "embed":
+            batch["embed"] = batch["embed"].astype(np.float32)
+        return batch
+
+
+def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -> Observation:
+    """The run's observation pipeline; HanoiWorld loads (or trains) its encoder bundle."""
+    if cfg.agent == "dreamerv3":
+        return Observation("frame", ((64, 64, 3), np.uint8), None, None)
+    from hanoiworld_jax.encoder import load_bundle
+
+    path = Path(bundle_path) if bundle_path is not None else resolve_encoder(cfg)
+    bundle = load_bundle(path)
+    return Observation("embed", ((bundle.embed_dim,), np.float16), bundle.embed, str(path))
+
+
+def build_agent(cfg: TrainConfig, obs: Observation):
     """The agent (networks + config) for this run."""
     from hanoiworld_jax.agents.config import agent_config
-    from hanoiworld_jax.agents.hanoiworld import make_agent
 
     agent_cfg = agent_config(cfg.schedule.agent_size)
-    return make_agent(agent_cfg, embed_dim, make_action_spec(cfg.task, cfg.action))
+    spec = make_action_spec(cfg.task, cfg.action)
+    if cfg.agent == "dreamerv3":
+        from hanoiworld_jax.agents import dreamerv3
+
+        depth = dreamerv3.pixel_config(cfg.schedule.agent_size).depth
+        return dreamerv3.make_agent(agent_cfg, spec, depth=depth)
+    from hanoiworld_jax.agents.hanoiworld import make_agent
+
+    return make_agent(agent_cfg, obs.spec[0][0], spec)
 
 
 class RandomPolicy:
@@ -277,14 +332,24 @@ class RandomPolicy:
 
 
 class AgentPolicy:
-    """The agent's act function as a host policy on embeddings ``[N, E]``.
+    """The agent's act function as a host policy on observations ``[N, ...]`` (embeddings
+    ``[N, E]`` for HanoiWorld, frames ``[N, 64, 64, 3]`` for DreamerV3).
 
     Keeps the RSSM carry between calls; row i resets when ``is_first[i]``. Keys are
-    ``fold_in(root, call index)`` so a policy is reproducible given its seed.
+    ``fold_in(root, call index)`` so a policy is reproducible given its seed. ``convert`` maps
+    the collector's input to what the act function reads (:meth:`Observation.policy_obs`).
     """
 
     def __init__(
-        self, agent: Any, act_fn: Any, params: Any, num_envs: int, key: Any, *, explore: bool
+        self,
+        agent: Any,
+        act_fn: Any,
+        params: Any,
+        num_envs: int,
+        key: Any,
+        *,
+        explore: bool,
+        convert: Any = None,
     ) -> None:
         import jax
 
@@ -295,13 +360,14 @@ class AgentPolicy:
         self.carry = initial_carry(agent, num_envs)
         self.key = key
         self.calls = 0
+        self.convert = convert
 
-    def __call__(self, embed: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
         if self.calls == 0:
             # A policy may take over mid-episode (after warm-up): start every row afresh.
             is_first = np.ones_like(is_first, dtype=bool)
-        # Round to float16 as replay stores it, so acting sees what the world model learned on.
-        obs = np.asarray(embed, np.float16).astype(np.float32)
+        if self.convert is not None:
+            obs = self.convert(obs)
         key = self.jax.random.fold_in(self.key, self.calls)
         self.calls += 1
         self.carry, action = self.act_fn(
@@ -311,10 +377,13 @@ class AgentPolicy:
 
 
 class EvalAgentPolicy:
-    """Wraps :class:`AgentPolicy` in the evaluation protocol: ``reset(seed)``, ``act(obs, env)``."""
+    """A trained agent in the evaluation protocol: ``reset(seed)``, ``act(obs, env)``.
 
-    def __init__(self, agent: Any, act_fn: Any, params: Any, embed: Any, key: Any) -> None:
-        self.agent, self.act_fn, self.params, self.embed = agent, act_fn, params, embed
+    Greedy (the policy's mode); each episode starts from the RSSM's initial state.
+    """
+
+    def __init__(self, agent: Any, act_fn: Any, params: Any, obs: Observation, key: Any) -> None:
+        self.agent, self.act_fn, self.params, self.obs = agent, act_fn, params, obs
         self.key = key
         self.policy: AgentPolicy | None = None
         self.first = True
@@ -332,10 +401,10 @@ class EvalAgentPolicy:
         )
         self.first = True
 
-    def act(self, obs: np.ndarray, env: Any) -> Any:
+    def act(self, frame: np.ndarray, env: Any) -> Any:
         assert self.policy is not None, "reset() before act()"
-        embedding = np.asarray(self.embed(np.asarray(obs)[None]))
-        action = self.policy(embedding, np.array([self.first]))[0]
+        obs = self.obs.frames_to_obs(np.asarray(frame)[None])
+        action = self.policy(obs, np.array([self.first]))[0]
         self.first = False
         return int(action) if np.ndim(action) == 0 else np.asarray(action, np.float32)
 
@@ -365,7 +434,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     from hanoiworld_jax.agents.world_model_agent import init_state, make_act_fn, make_train_step
     from hanoiworld_jax.checkpoint import Checkpointer
-    from hanoiworld_jax.encoder import load_bundle
     from hanoiworld_jax.envs import make_env
     from hanoiworld_jax.envs.collector import Collector
     from hanoiworld_jax.logging import MetricsLogger, config_to_dict, run_meta, write_json_atomic
@@ -383,9 +451,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.resume and not (run_dir / "checkpoints").exists():
         raise FileNotFoundError(f"--resume: {run_dir} has no checkpoints/ to continue from")
 
-    bundle_path = resolve_encoder(cfg)
-    bundle = load_bundle(bundle_path)
-    agent = build_agent(cfg, bundle.embed_dim)
+    obs = setup_observation(cfg)
+    agent = build_agent(cfg, obs)
     batch_size, seq_len = agent.cfg.batch_size, agent.cfg.seq_len
     write_json_atomic(
         run_dir / "config.json",
@@ -393,7 +460,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             "train": config_to_dict(cfg),
             "schedule": config_to_dict(sched),
             "agent": config_to_dict(agent.cfg),
-            "encoder_bundle": str(bundle_path),
+            "encoder_bundle": obs.bundle_path,
         },
     )
     write_json_atomic(run_dir / "meta.json", run_meta())
@@ -406,7 +473,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     action_shape: tuple[int, ...] = () if cfg.action == "discrete" else (2,)
     action_dtype = np.int32 if cfg.action == "discrete" else np.float32
-    spec = {"embed": ((bundle.embed_dim,), np.float16), "action": (action_shape, action_dtype)}
+    spec = {obs.key: obs.spec, "action": (action_shape, action_dtype)}
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=cfg.keep_checkpoints)
     counters = Counters()
     queue_path = run_dir / "replay.npz"
@@ -430,9 +497,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         queue,
         # Distinct seeds per collect epoch so a resumed run does not replay old scenarios.
         seed=cfg.seed * 1000 + counters.collect_calls,
-        encode=bundle.embed,
-        store_frames=False,
-        policy_on_embed=True,
+        encode=obs.encode,
+        store_frames=obs.key == "frame",
+        policy_on_embed=obs.encode is not None,
     )
     logger = MetricsLogger(run_dir)
     steps_per_update = batch_size * seq_len / sched.train_ratio
@@ -495,6 +562,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                         sched.num_envs,
                         jax.random.fold_in(key_act, counters.updates),
                         explore=True,
+                        convert=obs.policy_obs,
                     )
                 # The train step donates the state: always act with the current params.
                 agent_policy.params = state.params
@@ -532,7 +600,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 while counters.updates < target:
                     t1 = time.perf_counter()
                     batch = prefetch.next()
-                    batch["embed"] = batch["embed"].astype(np.float32)
+                    batch = obs.to_batch(batch)
                     timings["sample"] += time.perf_counter() - t1
                     t1 = time.perf_counter()
                     key = jax.random.fold_in(key_train, counters.updates)
@@ -571,9 +639,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if interrupted:
         raise KeyboardInterrupt
 
-    summary = evaluate_agent(
-        cfg, agent, act_fn, state.params, bundle.embed, key_eval, out=run_dir / "eval"
-    )
+    summary = evaluate_agent(cfg, agent, act_fn, state.params, obs, key_eval, out=run_dir / "eval")
     write_json_atomic(run_dir / "timings.json", {**timings, **dataclasses.asdict(counters)})
     from hanoiworld_jax.training_report import write_run_report
 
@@ -586,7 +652,7 @@ def evaluate_agent(
     agent: Any,
     act_fn: Any,
     params: Any,
-    embed: Any,
+    obs: Observation,
     key: Any,
     *,
     out: Path,
@@ -607,7 +673,7 @@ def evaluate_agent(
         video_episodes=sched.video_episodes,
         render=True,
     )
-    policy = EvalAgentPolicy(agent, act_fn, params, embed, key)
+    policy = EvalAgentPolicy(agent, act_fn, params, obs, key)
     return run_evaluation(eval_cfg, policy=policy, policy_name=cfg.agent, needs_frames=True)
 
 
@@ -617,7 +683,6 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
 
     from hanoiworld_jax.agents.world_model_agent import init_state, make_act_fn
     from hanoiworld_jax.checkpoint import Checkpointer
-    from hanoiworld_jax.encoder import load_bundle
     from hanoiworld_jax.evaluation import run_evaluation
 
     run_dir = Path(eval_cfg.run_dir)
@@ -635,8 +700,8 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     )
     if eval_cfg.task != train_cfg.task:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
-    bundle = load_bundle(saved["encoder_bundle"])
-    agent = build_agent(train_cfg, bundle.embed_dim)
+    obs = setup_observation(train_cfg, saved["encoder_bundle"])
+    agent = build_agent(train_cfg, obs)
     state = init_state(agent, jax.random.PRNGKey(0))
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=train_cfg.keep_checkpoints)
     try:
@@ -647,7 +712,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
     state, _ = restored
     policy = EvalAgentPolicy(
-        agent, make_act_fn(agent), state.params, bundle.embed, jax.random.PRNGKey(eval_cfg.seed)
+        agent, make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out or run_dir / f"eval_seed{eval_cfg.seed}")
     return run_evaluation(cfg, policy=policy, policy_name=train_cfg.agent, needs_frames=True)

@@ -8,8 +8,10 @@ import json
 import pytest
 
 from hanoiworld_jax.encoder import PRESETS, pretrain_encoder
+from hanoiworld_jax.evaluation import EvalConfig
 from hanoiworld_jax.logging import read_metrics
-from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, train
+from hanoiworld_jax.replay import TransitionQueue
+from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, evaluate_run, train
 
 
 @pytest.fixture(scope="module")
@@ -134,3 +136,39 @@ def test_train__non_finite_loss_stops_naming_it_and_keeps_last_checkpoint(
         train(debug_config(run_dir, bundle, env_steps=100, checkpoint_every=5))
     steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
     assert steps == [5]
+
+
+def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
+    run_dir = tmp_path / "run"
+    train(debug_config(run_dir, bundle, env_steps=40))
+    summary = evaluate_run(
+        EvalConfig(task="highway-fast", run_dir=run_dir, episodes=1, seed=5, render=True)
+    )
+    assert summary["policy"] == "hanoiworld" and summary["seeds"] == [5]
+    assert (run_dir / "eval_seed5" / "summary.json").exists()
+
+
+def test_train__dreamerv3_debug_run_replays_frames(tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = TrainConfig(
+        agent="dreamerv3",
+        preset="debug",
+        task="highway-fast",
+        run_dir=run_dir,
+        env_steps=40,
+        warmup_steps=20,
+        eval_episodes=1,
+        progress=False,
+    )
+    summary = train(cfg)
+    queue = TransitionQueue.load(run_dir / "replay.npz")
+    assert "frame" in queue.spec and "embed" not in queue.spec
+    assert json.loads((run_dir / "config.json").read_text())["encoder_bundle"] is None
+    assert summary["policy"] == "dreamerv3"
+    records = read_metrics(run_dir / "metrics.jsonl", kind="train")
+    assert len(records) == 10 and records[-1]["loss/decoder"] is not None
+
+
+def test_train_config__encoder_is_only_for_hanoiworld(tmp_path):
+    with pytest.raises(ValueError, match="pixels"):
+        TrainConfig(agent="dreamerv3", encoder=tmp_path)
