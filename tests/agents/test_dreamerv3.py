@@ -64,6 +64,9 @@ def train_step(agent):
     # Pure step wrapped in a trace counter, then jitted with the state donated: a retrace on a
     # later batch of the same shapes raises.
     pure = wma.make_train_step(agent, jit=False)
+    # chex counts traces per wrapped code object, shared by every agent's `step` closure: start
+    # this fixture's count from zero so another test module's compile is not counted here.
+    chex.clear_trace_counter()
     return jax.jit(chex.assert_max_traces(pure, n=1), donate_argnums=0)
 
 
