@@ -21,6 +21,7 @@ import logging
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -222,10 +223,15 @@ def write_video(frames: Sequence[np.ndarray], path: Path, *, fps: int = 5, scale
     import imageio.v2 as imageio
 
     big = [np.repeat(np.repeat(f, scale, axis=0), scale, axis=1) for f in frames]
-    if path.suffix == ".gif":
-        imageio.mimsave(path, big, duration=1.0 / fps, loop=0)
-    else:
-        imageio.mimsave(path, big, fps=fps, macro_block_size=1)
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with subprocess; JAX warns on any fork of a process that
+        # runs its threads. The child execs ffmpeg at once, so the deadlock it warns of cannot
+        # happen here.
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+        if path.suffix == ".gif":
+            imageio.mimsave(path, big, duration=1.0 / fps, loop=0)
+        else:
+            imageio.mimsave(path, big, fps=fps, macro_block_size=1)
     return path
 
 
