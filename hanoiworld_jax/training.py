@@ -127,8 +127,9 @@ class TrainConfig:
     seed: int = 0
     """Root seed: network init, collection seeds (seed*1000 + ...), RNG keys."""
     encoder: Path | None = None
-    """Encoder bundle directory (from `hanoiworld pretrain-encoder`); default: train one now
-    with the preset's encoder config, or reuse the one cached under runs/encoders/."""
+    """Encoder bundle directory (from `hanoiworld pretrain-encoder`), or a converted V-JEPA 2
+    checkpoint (`hanoiworld convert-vjepa2` OUT: its head stage is trained now); default: train
+    a bundle now with the preset's encoder config, or reuse the one cached under runs/encoders/."""
     run_dir: Path | None = None
     """Run directory (default: runs/<agent>_<task>_<preset>_seed<seed>)."""
     resume: bool = False
@@ -219,14 +220,26 @@ class NonFiniteLossError(RuntimeError):
 
 
 def resolve_encoder(cfg: TrainConfig) -> Path:
-    """The bundle path: ``cfg.encoder``, a cached one, or one trained now."""
+    """The bundle path: ``cfg.encoder``, a cached one, or one trained now.
+
+    ``cfg.encoder`` may be an encoder bundle (used as it is) or a converted V-JEPA 2 checkpoint
+    (``hanoiworld convert-vjepa2`` OUT): then the frozen backbone is that checkpoint and only the
+    bottleneck + spatial predictor stage runs now (no backbone pretraining), cached like any
+    other bundle.
+    """
+    from hanoiworld_jax.vjepa2.io import is_bundle as is_vjepa2_checkpoint
+
+    checkpoint = None
     if cfg.encoder is not None:
-        return Path(cfg.encoder)
+        if not is_vjepa2_checkpoint(cfg.encoder):
+            return Path(cfg.encoder)
+        checkpoint = Path(cfg.encoder)
     from hanoiworld_jax.encoder import PRESETS as ENCODER_PRESETS
     from hanoiworld_jax.encoder import pretrain_encoder
 
     preset_name = RUN_PRESETS[cfg.preset].encoder_preset
-    out_dir = Path("runs") / "encoders" / f"{cfg.task}_{preset_name}_seed{cfg.seed}"
+    tag = f"_on_{checkpoint.resolve().name}" if checkpoint is not None else ""
+    out_dir = Path("runs") / "encoders" / f"{cfg.task}_{preset_name}{tag}_seed{cfg.seed}"
     bundle = out_dir / "bundle"
     if (bundle / "bundle.json").exists():
         log.info("reusing the encoder bundle %s", bundle)
@@ -246,6 +259,7 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
         out_dir=out_dir,
         seed=cfg.seed,
         progress=cfg.progress,
+        backbone_checkpoint=checkpoint,
     )
     return Path(pretrain_encoder(pretrain_cfg))
 

@@ -172,3 +172,24 @@ def test_train__dreamerv3_debug_run_replays_frames(tmp_path):
 def test_train_config__encoder_is_only_for_hanoiworld(tmp_path):
     with pytest.raises(ValueError, match="pixels"):
         TrainConfig(agent="dreamerv3", encoder=tmp_path)
+
+
+def test_train__encoder_may_be_a_converted_vjepa2_checkpoint(tmp_path, monkeypatch):
+    import jax
+    import numpy as np
+
+    from hanoiworld_jax import vjepa2
+    from hanoiworld_jax.encoder.config import DEBUG_BACKBONE
+
+    # A "converted checkpoint": what `hanoiworld convert-vjepa2` writes (random weights).
+    module = vjepa2.VisionTransformer(DEBUG_BACKBONE)
+    params = module.init(jax.random.PRNGKey(0), np.zeros((1, 1, 64, 64, 3), np.float32))
+    checkpoint = tmp_path / "converted"
+    vjepa2.save(checkpoint, DEBUG_BACKBONE, params["params"])
+    monkeypatch.chdir(tmp_path)  # the head stage's bundle is cached under ./runs/encoders/
+    run_dir = tmp_path / "run"
+    train(debug_config(run_dir, checkpoint, env_steps=30))
+    bundle = json.loads((run_dir / "config.json").read_text())["encoder_bundle"]
+    assert "_on_converted_" in bundle
+    meta = json.loads((tmp_path / bundle / "bundle.json").read_text())
+    assert meta["metadata"]["backbone_name"] is None  # the backbone came from the checkpoint
