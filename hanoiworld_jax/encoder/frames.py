@@ -201,7 +201,9 @@ def collect_frames(
             episode_seed = seed * 100_003 + episode_id
             obs, _ = env.reset(seed=episode_seed)
             policy.reset(episode_seed)
-            for t in range(max_episode_frames):
+
+            def record(obs: np.ndarray, episode_id: int = episode_id) -> None:
+                nonlocal count
                 if obs.shape != frames.shape[1:]:
                     raise ValueError(f"{task} gives frames {obs.shape}, expected (64, 64, 3)")
                 frames[count] = obs
@@ -210,18 +212,16 @@ def collect_frames(
                     labels[key][count] = value
                 count += 1
                 bar.update(1)
+
+            for t in range(max_episode_frames):
+                record(obs)
                 if count == num_frames or t == max_episode_frames - 1:
                     break
                 obs, _, terminated, truncated, _ = env.step(policy.act(obs, env))
                 if terminated or truncated:
                     # Record the last frame too: crashes are informative scenes.
                     if count < num_frames:
-                        frames[count] = obs
-                        episode[count] = episode_id
-                        for key, value in simulator_labels(env).items():
-                            labels[key][count] = value
-                        count += 1
-                        bar.update(1)
+                        record(obs)
                     break
             episode_id += 1
     finally:
