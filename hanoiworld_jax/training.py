@@ -35,9 +35,12 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-AGENTS = ("hanoiworld", "dreamerv3")
-"""Agents ``hanoiworld train --agent`` knows: HanoiWorld (frozen-encoder embeddings) and the
-DreamerV3 pixel baseline (same RSSM and actor-critic, CNN encoder/decoder on the frames)."""
+AGENTS = ("hanoiworld", "dreamerv3", "vqvae")
+"""Agents ``hanoiworld train --agent`` knows: HanoiWorld (frozen-encoder embeddings), the
+DreamerV3 pixel baseline (same RSSM and actor-critic, CNN encoder/decoder on the frames) and
+the VQ-VAE + ConvLSTM + PPO baseline (after Robine et al. 2020, frames)."""
+PIXEL_AGENTS = ("dreamerv3", "vqvae")
+"""Agents that read the 64x64 frames themselves (replay stores frames, no frozen encoder)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +121,9 @@ RUN_PRESETS: dict[str, RunPreset] = {
 class TrainConfig:
     """Train an agent end to end: encoder bundle, warm-up, collect/train, evaluate, report."""
 
-    agent: Literal["hanoiworld", "dreamerv3"] = "hanoiworld"
-    """Agent to train: hanoiworld (frozen JEPA encoder) or dreamerv3 (pixel reconstruction)."""
+    agent: Literal["hanoiworld", "dreamerv3", "vqvae"] = "hanoiworld"
+    """Agent to train: hanoiworld (frozen JEPA encoder), dreamerv3 (pixel reconstruction) or
+    vqvae (VQ-VAE + ConvLSTM world model, PPO in imagination; discrete actions)."""
     task: str = "highway-fast"
     """Task: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast."""
     preset: Literal["debug", "quick", "paper"] = "quick"
@@ -178,6 +182,11 @@ class TrainConfig:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir: the run directory to continue")
+        if self.agent == "vqvae" and self.action != "discrete":
+            raise ValueError(
+                "--agent vqvae takes discrete actions only (PPO with a categorical policy); "
+                "use --action discrete"
+            )
         if self.encoder is not None and self.agent != "hanoiworld":
             raise ValueError(f"--encoder is for the hanoiworld agent; {self.agent} reads pixels")
         if self.encoder is not None and not Path(self.encoder).exists():
@@ -307,7 +316,7 @@ class Observation:
 
 def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -> Observation:
     """The run's observation pipeline; HanoiWorld loads (or trains) its encoder bundle."""
-    if cfg.agent == "dreamerv3":
+    if cfg.agent in PIXEL_AGENTS:
         return Observation("frame", ((64, 64, 3), np.uint8), None, None)
     from hanoiworld_jax.encoder import load_bundle
 
@@ -320,8 +329,12 @@ def build_agent(cfg: TrainConfig, obs: Observation):
     """The agent (networks + config) for this run."""
     from hanoiworld_jax.agents.config import agent_config
 
-    agent_cfg = agent_config(cfg.schedule.agent_size)
     spec = make_action_spec(cfg.task, cfg.action)
+    if cfg.agent == "vqvae":
+        from hanoiworld_jax.agents import vqvae
+
+        return vqvae.make_agent(vqvae.vq_config(cfg.schedule.agent_size), spec)
+    agent_cfg = agent_config(cfg.schedule.agent_size)
     if cfg.agent == "dreamerv3":
         from hanoiworld_jax.agents import dreamerv3
 
@@ -367,11 +380,11 @@ class AgentPolicy:
     ) -> None:
         import jax
 
-        from hanoiworld_jax.agents.world_model_agent import initial_carry
+        from hanoiworld_jax.agents.registry import agent_module
 
         self.jax = jax
         self.act_fn, self.params, self.explore = act_fn, params, explore
-        self.carry = initial_carry(agent, num_envs)
+        self.carry = agent_module(agent).initial_carry(agent, num_envs)
         self.key = key
         self.calls = 0
         self.convert = convert
@@ -446,7 +459,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Runs the whole pipeline; returns the evaluation summary (also in the run directory)."""
     import jax
 
-    from hanoiworld_jax.agents.world_model_agent import init_state, make_act_fn, make_train_step
+    from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.envs import make_env
     from hanoiworld_jax.envs.collector import Collector
@@ -467,6 +480,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     obs = setup_observation(cfg)
     agent = build_agent(cfg, obs)
+    api = agent_module(agent)
+    init_state, make_train_step, make_act_fn = api.init_state, api.make_train_step, api.make_act_fn
     batch_size, seq_len = agent.cfg.batch_size, agent.cfg.seq_len
     write_json_atomic(
         run_dir / "config.json",
@@ -695,7 +710,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     """``hanoiworld evaluate --run-dir DIR``: the trained agent of a run on the given seeds."""
     import jax
 
-    from hanoiworld_jax.agents.world_model_agent import init_state, make_act_fn
+    from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.evaluation import run_evaluation
 
@@ -716,7 +731,8 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
     obs = setup_observation(train_cfg, saved["encoder_bundle"])
     agent = build_agent(train_cfg, obs)
-    state = init_state(agent, jax.random.PRNGKey(0))
+    api = agent_module(agent)
+    state = api.init_state(agent, jax.random.PRNGKey(0))
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=train_cfg.keep_checkpoints)
     try:
         restored = checkpointer.restore(state)
@@ -726,7 +742,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
     state, _ = restored
     policy = EvalAgentPolicy(
-        agent, make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
+        agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out or run_dir / f"eval_seed{eval_cfg.seed}")
     return run_evaluation(cfg, policy=policy, policy_name=train_cfg.agent, needs_frames=True)

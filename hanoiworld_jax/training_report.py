@@ -27,7 +27,19 @@ WORLD_MODEL_CURVES = {
     "loss/reward": "reward loss",
     "loss/decoder": "embedding decoder loss",
 }
-"""Metric key -> panel title of the world-model figure."""
+"""Metric key -> panel title of the world-model figure (RSSM agents)."""
+
+VQ_WORLD_MODEL_CURVES = {
+    "vq/recon_mse": "reconstruction MSE",
+    "vq/commitment": "commitment",
+    "vq/perplexity": "codebook perplexity",
+    "dynamics/code_nll": "next-code NLL",
+    "dynamics/code_accuracy": "next-code accuracy",
+    "dynamics/reward_mse": "reward MSE",
+    "dynamics/term_nll": "termination NLL",
+    "world_model/loss": "world-model loss",
+}
+"""The same for the VQ-VAE + ConvLSTM baseline."""
 
 
 def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
@@ -37,11 +49,14 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
     train = read_metrics(metrics_path, kind="train") if metrics_path.exists() else []
     episodes = read_metrics(metrics_path, kind="episode") if metrics_path.exists() else []
     window = max(1, len(train) // 30)
+    curves = (
+        VQ_WORLD_MODEL_CURVES if any("vq/recon_mse" in r for r in train) else WORLD_MODEL_CURVES
+    )
     plot_metric_grid(
         train,
-        list(WORLD_MODEL_CURVES),
+        list(curves),
         run_dir / "world_model_losses.png",
-        titles=WORLD_MODEL_CURVES,
+        titles=curves,
         suptitle=f"world model ({summary.get('task', '')})",
         window=window,
     )
@@ -50,7 +65,9 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
             k
             for r in train
             for k in r
-            if k.startswith(("actor/", "critic/", "loss/actor", "loss/critic", "loss/slow_critic"))
+            if k.startswith(
+                ("actor/", "critic/", "loss/actor", "loss/critic", "loss/slow_critic", "ppo/")
+            )
         }
     )
     if ac_keys:

@@ -193,3 +193,40 @@ def test_train__encoder_may_be_a_converted_vjepa2_checkpoint(tmp_path, monkeypat
     assert "_on_converted_" in bundle
     meta = json.loads((tmp_path / bundle / "bundle.json").read_text())
     assert meta["metadata"]["backbone_name"] is None  # the backbone came from the checkpoint
+
+
+def test_train__vqvae_debug_run_resumes_and_reevaluates(tmp_path):
+    run_dir = tmp_path / "run"
+
+    def cfg(env_steps, resume=False):
+        return TrainConfig(
+            agent="vqvae",
+            preset="debug",
+            task="highway-fast",
+            run_dir=run_dir,
+            env_steps=env_steps,
+            warmup_steps=20,
+            eval_episodes=1,
+            progress=False,
+            resume=resume,
+        )
+
+    summary = train(cfg(40))
+    assert summary["policy"] == "vqvae"
+    queue = TransitionQueue.load(run_dir / "replay.npz")
+    assert "frame" in queue.spec and "embed" not in queue.spec
+    records = read_metrics(run_dir / "metrics.jsonl", kind="train")
+    assert len(records) == 10 and records[-1]["dynamics/code_nll"] is not None
+    assert (run_dir / "world_model_losses.png").exists()
+    train(cfg(60, resume=True))
+    steps = [r["step"] for r in read_metrics(run_dir / "metrics.jsonl", kind="train")]
+    assert steps == list(range(1, 21))
+    again = evaluate_run(
+        EvalConfig(task="highway-fast", run_dir=run_dir, episodes=1, seed=5, render=True)
+    )
+    assert again["policy"] == "vqvae" and again["seeds"] == [5]
+
+
+def test_train_config__vqvae_is_discrete_only():
+    with pytest.raises(ValueError, match="discrete actions only"):
+        TrainConfig(agent="vqvae", action="continuous")

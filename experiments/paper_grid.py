@@ -1,0 +1,58 @@
+"""The paper's experiment: agents x tasks x seeds, then its tables and learning curves.
+
+    python experiments/paper_grid.py --budget cpu --out runs/grid_cpu --jobs 2
+    python experiments/paper_grid.py --budget cpu --out runs/grid_cpu --report-only
+
+Budgets (hanoiworld_jax.grid.BUDGETS): ``cpu`` (highway-fast, merge-fast, roundabout-fast;
+quick sizes; 1500 env steps (300 random) and train ratio 32 for every agent; 3 seeds; 34 evaluation
+episodes per seed),
+``paper`` (highway, merge, roundabout; paper sizes; 100k env steps for DreamerV3 and VQ-VAE,
+5000 for HanoiWorld; 100 evaluation episodes; meant for a GPU), ``smoke`` (a minute).
+Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
+kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+from hanoiworld_jax import grid
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--budget", choices=sorted(grid.BUDGETS), default="cpu")
+    parser.add_argument("--out", type=Path, default=None, help="default runs/grid_<budget>")
+    parser.add_argument("--agents", default=",".join(grid.AGENTS), help="comma-separated")
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    parser.add_argument("--report-only", action="store_true", help="tables from finished runs")
+    parser.add_argument("--floors", type=Path, default=Path("docs/floors/floors.json"))
+    args = parser.parse_args(argv)
+    agents = [a for a in args.agents.split(",") if a]
+    unknown = [a for a in agents if a not in grid.AGENTS]
+    if unknown:
+        parser.error(f"unknown agents {unknown}; choose from {list(grid.AGENTS)}")
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
+    out = args.out or Path("runs") / f"grid_{args.budget}"
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    failed = 0
+    if not args.report_only:
+        records = grid.run_grid(grid.BUDGETS[args.budget], out, agents=agents, jobs=args.jobs)
+        failed = sum(not r["ok"] for r in records)
+    command = "python experiments/paper_grid.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
+    path = grid.write_report(
+        args.budget, out, agents=agents, floors_path=args.floors, command=command.strip()
+    )
+    print(path.read_text())
+    if failed:
+        print(f"{failed} run(s) failed; see <run>/error.txt", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

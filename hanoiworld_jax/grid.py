@@ -1,0 +1,478 @@
+"""The paper's experiment: agents x tasks x seeds under one budget, and its tables (host).
+
+``python experiments/paper_grid.py --budget cpu`` runs every (agent, task, seed) through
+:func:`hanoiworld_jax.training.train`: the same tasks, frames, actions, reward, env-step
+budget, evaluation seeds and protocol for every agent. Then :func:`write_report` writes
+
+- ``results.md``: the paper's two tables (collision rate; average episode reward, paper
+  reward) as mean ± std over all evaluation episodes of all seeds, each cell also giving the
+  per-seed means (the spread across seeds); then mean speed and success; rows for the
+  scripted floors (``docs/floors``) and the paper's published numbers (marked so);
+- ``results.json``: the same numbers, per seed too;
+- ``learning_curves.png``: training-episode return against env steps, one panel per task, one
+  line per agent (mean over seeds of binned returns, band = min..max over seeds).
+
+Runs are resumable: a finished run (``eval/summary.json``) is skipped, an interrupted one
+continues from its checkpoint. A failing run is reported and the others go on.
+
+Budgets (:data:`BUDGETS`): ``cpu`` (fast tasks, quick sizes, a reduced budget equal for all
+agents) finishes in a few hours on 2 cores; ``paper`` is the paper's (full tasks, 100k env
+steps for the baselines and 5000 for HanoiWorld, 100 evaluation episodes), for a GPU;
+``smoke`` proves the pipeline in a minute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+import traceback
+import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+AGENTS = ("hanoiworld", "dreamerv3", "vqvae")
+
+PAPER_TASKS = {"highway": "highway-v0", "merge": "merge-v0", "roundabout": "roundabout-v0"}
+"""Our task name -> the paper's column."""
+
+_HIGHWAY, _MERGE, _ROUNDABOUT = "highway", "merge", "roundabout"
+PUBLISHED = {
+    # The paper's tab:collision_rate and tab:avg_reward (100 episodes, mean ± std). Its agents
+    # saw different observations, actions and rewards from ours and from each other.
+    "collision_rate": {
+        "dreamerv3": {_HIGHWAY: (0.550, 0.497), _MERGE: (0.030, 0.171), _ROUNDABOUT: (0.5, 0.5)},
+        "vqvae": {_HIGHWAY: (1.000, 0.000), _MERGE: (0.290, 0.454), _ROUNDABOUT: (0.570, 0.495)},
+        "hanoiworld": {_HIGHWAY: (0.2, 0.4), _MERGE: (0.970, 0.170), _ROUNDABOUT: (0.340, 0.473)},
+    },
+    "reward_paper": {
+        "dreamerv3": {
+            _HIGHWAY: (51.065, 52.7),
+            _MERGE: (41.973, 2.896),
+            _ROUNDABOUT: (9.423, 6.171),
+        },
+        "vqvae": {_HIGHWAY: (3.121, 12.047), _MERGE: (30.114, 11.664), _ROUNDABOUT: (3.826, 4.643)},
+        "hanoiworld": {
+            _HIGHWAY: (13.163, 23.277),
+            _MERGE: (13.48, 5.703),
+            _ROUNDABOUT: (9.818, 6.252),
+        },
+    },
+}
+"""Published (not reproduced) numbers, by metric, agent and base task."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """One grid: which tasks and seeds, and the schedule every agent gets."""
+
+    tasks: tuple[str, ...]
+    preset: str
+    """Run preset (sizes and defaults): debug, quick or paper."""
+    env_steps: dict[str, int]
+    """Env steps per agent (``"*"`` for all)."""
+    eval_episodes: int
+    """Evaluation episodes per run (seed); the tables pool them over seeds."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    warmup_steps: int | None = None
+    train_ratio: float | None = None
+
+    def steps_for(self, agent: str) -> int:
+        return self.env_steps.get(agent, self.env_steps["*"])
+
+
+BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        tasks=("highway-fast",),
+        preset="debug",
+        env_steps={"*": 40},
+        eval_episodes=1,
+        seeds=(0, 1),
+        warmup_steps=20,
+    ),
+    # Equal for all agents; sized so that 3 agents x 3 tasks x 3 seeds finish in a few hours on
+    # the 2-core CPU (two runs at a time).
+    "cpu": Budget(
+        tasks=("highway-fast", "merge-fast", "roundabout-fast"),
+        preset="quick",
+        env_steps={"*": 1500},
+        eval_episodes=34,
+        warmup_steps=300,
+        train_ratio=32.0,
+    ),
+    # The paper's budgets (its section on training): 100k env steps for DreamerV3 and VQ-VAE,
+    # 5000 for HanoiWorld; 100 evaluation episodes. Meant for a GPU.
+    "paper": Budget(
+        tasks=("highway", "merge", "roundabout"),
+        preset="paper",
+        env_steps={"*": 100_000, "hanoiworld": 5000},
+        eval_episodes=100,
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    agent: str
+    task: str
+    seed: int
+
+    def run_dir(self, out: Path) -> Path:
+        return Path(out) / "runs" / f"{self.agent}_{self.task}_seed{self.seed}"
+
+
+def train_config(spec: RunSpec, budget: Budget, out: Path, encoder: Path | None = None):
+    """The TrainConfig of one grid cell (resuming it if it has checkpoints)."""
+    from hanoiworld_jax.training import TrainConfig
+
+    run_dir = spec.run_dir(out)
+    return TrainConfig(
+        agent=spec.agent,  # type: ignore[arg-type]
+        task=spec.task,
+        preset=budget.preset,  # type: ignore[arg-type]
+        seed=spec.seed,
+        encoder=encoder,
+        run_dir=run_dir,
+        resume=(run_dir / "checkpoints").exists(),
+        env_steps=budget.steps_for(spec.agent),
+        warmup_steps=budget.warmup_steps,
+        train_ratio=budget.train_ratio,
+        eval_episodes=budget.eval_episodes,
+        progress=False,
+    )
+
+
+def is_done(spec: RunSpec, out: Path) -> bool:
+    return (spec.run_dir(out) / "eval" / "summary.json").exists()
+
+
+def _run_one(spec: RunSpec, budget: Budget, out: str, encoder: str | None) -> dict[str, Any]:
+    """Worker: one training run; returns a status record (never raises)."""
+    from hanoiworld_jax.training import train
+
+    run_dir = spec.run_dir(Path(out))
+    if run_dir.exists() and not (run_dir / "checkpoints").exists():
+        shutil.rmtree(run_dir)  # died before its first checkpoint: start it afresh
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "grid.log")
+    logging.getLogger().addHandler(handler)
+    logging.getLogger().setLevel(logging.INFO)
+    start = time.perf_counter()
+    try:
+        cfg = train_config(spec, budget, Path(out), Path(encoder) if encoder else None)
+        train(cfg)
+        status = {"ok": True}
+    except Exception as exc:  # a failing run is reported; the grid goes on
+        (run_dir / "error.txt").write_text(traceback.format_exc())
+        status = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+    finally:
+        logging.getLogger().removeHandler(handler)
+    return {**dataclasses.asdict(spec), **status, "wall_s": time.perf_counter() - start}
+
+
+def _encoder_for(task: str, budget: Budget) -> str:
+    """Worker: the HanoiWorld encoder bundle of a task (trained once, seed 0, cached)."""
+    from hanoiworld_jax.training import TrainConfig, resolve_encoder
+
+    cfg = TrainConfig(agent="hanoiworld", task=task, preset=budget.preset, seed=0, progress=False)  # type: ignore[arg-type]
+    return str(resolve_encoder(cfg))
+
+
+def run_grid(
+    budget: Budget,
+    out: Path,
+    *,
+    agents: Sequence[str] = AGENTS,
+    jobs: int = 2,
+    run_fn: Callable[..., dict[str, Any]] = _run_one,
+    encoder_fn: Callable[[str, Budget], str] = _encoder_for,
+) -> list[dict[str, Any]]:
+    """Runs every unfinished (agent, task, seed) of the grid, ``jobs`` at a time.
+
+    HanoiWorld's frozen encoder is trained once per task (seed 0, cached under
+    ``runs/encoders/``) and shared by its seeds: the seeds vary the agent, not the encoder.
+    Longest runs (DreamerV3) are started first. Returns the status records (also written to
+    ``<out>/grid_status.json``).
+    """
+    for agent in agents:
+        if agent not in AGENTS:
+            raise ValueError(f"unknown agent {agent!r}; choose from {AGENTS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    order = {"dreamerv3": 0, "vqvae": 1, "hanoiworld": 2}
+    specs = [
+        RunSpec(agent, task, seed)
+        for agent in sorted(agents, key=lambda a: order[a])
+        for task in budget.tasks
+        for seed in budget.seeds
+    ]
+    todo = [s for s in specs if not is_done(s, out)]
+    log.info("%d of %d runs to do", len(todo), len(specs))
+    records: list[dict[str, Any]] = []
+    context = get_context("spawn")  # fresh interpreters: JAX state is not fork-safe
+    with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        encoders: dict[str, str] = {}
+        hanoi_tasks = sorted({s.task for s in todo if s.agent == "hanoiworld"})
+        enc_futures = {t: pool.submit(encoder_fn, t, budget) for t in hanoi_tasks}
+        futures = [
+            pool.submit(run_fn, s, budget, str(out), None) for s in todo if s.agent != "hanoiworld"
+        ]
+        for task, future in enc_futures.items():
+            encoders[task] = future.result()
+        futures += [
+            pool.submit(run_fn, s, budget, str(out), encoders[s.task])
+            for s in todo
+            if s.agent == "hanoiworld"
+        ]
+        for future in futures:
+            record = future.result()
+            records.append(record)
+            state = "done" if record["ok"] else f"FAILED ({record['error']})"
+            print(
+                f"{record['agent']:10s} {record['task']:16s} seed {record['seed']}: {state} "
+                f"in {record['wall_s']:.0f} s",
+                flush=True,
+            )
+    (out / "grid_status.json").write_text(json.dumps(records, indent=1))
+    return records
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregation
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a torn last line
+    return rows
+
+
+def _stats(values: Sequence[float]) -> dict[str, float]:
+    array = np.asarray(values, np.float64)
+    return {"mean": float(array.mean()), "std": float(array.std()), "n": int(array.size)}
+
+
+METRICS = {
+    "collision_rate": lambda e: float(e["crashed"]),
+    "reward_paper": lambda e: float(e["reward_paper"]),
+    "mean_speed": lambda e: float(e["mean_speed"]),
+    "success_rate": lambda e: float(e["success"]),
+}
+"""Per-episode values the tables report."""
+
+
+def collect_results(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -> dict[str, Any]:
+    """Pooled and per-seed statistics of every finished (agent, task).
+
+    Returns ``{agent: {task: {"seeds": [...], "episodes": n, metric: {"mean", "std", "n",
+    "per_seed": [...]}}}}``; cells with no finished run are absent.
+    """
+    results: dict[str, Any] = {}
+    for agent in agents:
+        for task in budget.tasks:
+            per_seed: dict[int, list[dict[str, Any]]] = {}
+            for seed in budget.seeds:
+                path = RunSpec(agent, task, seed).run_dir(out) / "eval" / "episodes.jsonl"
+                if path.exists():
+                    per_seed[seed] = _read_jsonl(path)
+            if not per_seed:
+                continue
+            cell: dict[str, Any] = {
+                "seeds": sorted(per_seed),
+                "episodes": sum(len(v) for v in per_seed.values()),
+            }
+            for name, get in METRICS.items():
+                pooled = [get(e) for eps in per_seed.values() for e in eps]
+                cell[name] = {
+                    **_stats(pooled),
+                    "per_seed": [
+                        float(np.mean([get(e) for e in per_seed[s]])) for s in sorted(per_seed)
+                    ],
+                }
+            results.setdefault(agent, {})[task] = cell
+    return results
+
+
+def load_floors(floors_path: Path, tasks: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Scripted floors ``{policy: {task: summary}}`` from ``floors.json`` (paper reward mode)."""
+    if not Path(floors_path).exists():
+        return {}
+    floors: dict[str, dict[str, Any]] = {}
+    for row in json.loads(Path(floors_path).read_text()):
+        if row["task"] in tasks and row.get("reward_mode", "paper") == "paper":
+            floors.setdefault(row["policy"], {})[row["task"]] = row
+    return floors
+
+
+def _base_task(task: str) -> str:
+    return task.removesuffix("-fast")
+
+
+def _cell(stat: dict[str, Any] | None, digits: int, seeds: bool = True) -> str:
+    if stat is None:
+        return "–"
+    text = f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+    if seeds and stat.get("per_seed") and len(stat["per_seed"]) > 1:
+        text += " (seeds " + " / ".join(f"{v:.{digits}f}" for v in stat["per_seed"]) + ")"
+    return text
+
+
+def markdown_tables(
+    results: dict[str, Any],
+    budget: Budget,
+    floors: dict[str, dict[str, Any]] | None = None,
+    agents: Sequence[str] = AGENTS,
+) -> str:
+    """The paper's two tables plus speed/success, as Markdown."""
+    floors = floors or {}
+    header = "| agent | " + " | ".join(budget.tasks) + " |\n|---|" + "---|" * len(budget.tasks)
+    sections = []
+    for metric, title, digits in (
+        ("collision_rate", "Collision rate", 3),
+        ("reward_paper", "Average episode reward (paper reward)", 2),
+        ("mean_speed", "Mean speed (m/s)", 1),
+        ("success_rate", "Success rate", 2),
+    ):
+        rows = [f"**{title}** (mean ± std over all evaluation episodes of all seeds)", "", header]
+        for agent in agents:
+            cells = [
+                _cell(results.get(agent, {}).get(t, {}).get(metric), digits) for t in budget.tasks
+            ]
+            rows.append(f"| {agent} | " + " | ".join(cells) + " |")
+        for policy in ("random", "idle", "slower", "safe"):
+            if policy in floors:
+                cells = [
+                    _cell(floors[policy].get(t, {}).get(metric), digits, False)
+                    for t in budget.tasks
+                ]
+                rows.append(f"| floor: {policy} | " + " | ".join(cells) + " |")
+        if metric in PUBLISHED:
+            for agent in agents:
+                pub = PUBLISHED[metric][agent]
+                cells = []
+                for t in budget.tasks:
+                    value = pub.get(_base_task(t))
+                    cells.append(f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}" if value else "–")
+                rows.append(f"| *published: {agent}* | " + " | ".join(cells) + " |")
+        sections.append("\n".join(rows))
+    return "\n\n".join(sections) + "\n"
+
+
+def learning_curves(
+    budget: Budget, out: Path, path: Path, agents: Sequence[str] = AGENTS, bins: int = 12
+) -> Path:
+    """One panel per task: training-episode return vs env steps, one line per agent."""
+    from hanoiworld_jax.report import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(budget.tasks), figsize=(5.0 * len(budget.tasks), 3.8))
+    axes = np.atleast_1d(axes)
+    top = max(budget.steps_for(a) for a in agents)
+    edges = np.linspace(0, top, bins + 1)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    for ax, task in zip(axes, budget.tasks, strict=True):
+        for agent in agents:
+            curves = []
+            for seed in budget.seeds:
+                metrics = RunSpec(agent, task, seed).run_dir(out) / "metrics.jsonl"
+                if not metrics.exists():
+                    continue
+                eps = [r for r in _read_jsonl(metrics) if r.get("kind") == "episode"]
+                xs = np.asarray([r["step"] for r in eps], float)
+                ys = np.asarray([r["return"] for r in eps], float)
+                which = np.digitize(xs, edges) - 1
+                curves.append(
+                    [ys[which == b].mean() if np.any(which == b) else np.nan for b in range(bins)]
+                )
+            if not curves:
+                continue
+            curves_arr = np.asarray(curves)
+            with warnings.catch_warnings():  # bins without an episode in any seed are NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(curves_arr, axis=0)
+                low, high = np.nanmin(curves_arr, 0), np.nanmax(curves_arr, 0)
+            ax.plot(centres, mean, lw=1.8, marker=".", label=f"{agent} ({len(curves)} seeds)")
+            ax.fill_between(centres, low, high, alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("training episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    budget_name: str,
+    out: Path,
+    *,
+    agents: Sequence[str] = AGENTS,
+    floors_path: Path = Path("docs/floors/floors.json"),
+    command: str | None = None,
+) -> Path:
+    """results.md, results.json and learning_curves.png under ``out``."""
+    budget = BUDGETS[budget_name]
+    out = Path(out)
+    results = collect_results(budget, out, agents)
+    floors = load_floors(floors_path, budget.tasks)
+    learning_curves(budget, out, out / "learning_curves.png", agents)
+    wall = {}
+    for agent in agents:
+        for task in budget.tasks:
+            for seed in budget.seeds:
+                timings = RunSpec(agent, task, seed).run_dir(out) / "timings.json"
+                if timings.exists():
+                    wall.setdefault(agent, []).append(sum(
+                        v for k, v in json.loads(timings.read_text()).items()
+                        if k in ("collect", "train", "sample", "checkpoint")
+                    ))  # fmt: skip
+    steps = ", ".join(f"{a} {budget.steps_for(a)}" for a in agents)
+    first = 100_000
+    lines = [
+        f"# Paper grid: budget `{budget_name}`",
+        "",
+        f"Command: `{command}`" if command else "",
+        "",
+        f"Tasks {', '.join(budget.tasks)}; seeds {', '.join(map(str, budget.seeds))}; preset "
+        f"`{budget.preset}`; env steps per run: {steps}"
+        + (f"; random warm-up {budget.warmup_steps}" if budget.warmup_steps is not None else "")
+        + (f"; train ratio {budget.train_ratio:g}" if budget.train_ratio else "")
+        + f". Evaluation: {budget.eval_episodes} greedy episodes per run on held-out seeds "
+        f"{first}..{first + budget.eval_episodes - 1} (the same scenarios for every agent and "
+        "seed), paper reward. Cells: mean ± std over all episodes of all seeds, then each seed's "
+        "mean. Floors: scripted policies from `docs/floors` (seeds 0..N-1, not the held-out "
+        "seeds). *Published* rows: the paper's tables for highway-v0 / merge-v0 / roundabout-v0 "
+        "(its agents saw other observations, actions and rewards; not reproduced here).",
+        "",
+        markdown_tables(results, budget, floors, agents),
+        "Training wall time per run (collect + train + sample + checkpoint, seconds): "
+        + "; ".join(
+            f"{a} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f})"
+            for a, v in wall.items()
+        )
+        + ".",
+        "",
+        "Learning curves: `learning_curves.png`.",
+        "",
+    ]
+    (out / "results.json").write_text(
+        json.dumps({"budget": budget_name, "results": results}, indent=1)
+    )
+    path = out / "results.md"
+    path.write_text("\n".join(lines))
+    return path

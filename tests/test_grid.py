@@ -1,0 +1,92 @@
+"""The paper grid: scheduling (with a stand-in for training), aggregation and the tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hanoiworld_jax import grid
+
+BUDGET = grid.Budget(
+    tasks=("highway-fast", "merge-fast"), preset="debug", env_steps={"*": 40}, eval_episodes=2,
+    seeds=(0, 1),
+)  # fmt: skip
+
+
+def fake_run(spec, budget, out, encoder):
+    """Writes what a finished run leaves: eval episodes, metrics, timings."""
+    run_dir = spec.run_dir(Path(out))
+    (run_dir / "eval").mkdir(parents=True, exist_ok=True)
+    crashed = spec.agent == "dreamerv3"
+    episodes = [
+        {"crashed": crashed, "reward_paper": 10.0 * spec.seed + i, "mean_speed": 20.0,
+         "success": not crashed}
+        for i in range(budget.eval_episodes)
+    ]  # fmt: skip
+    (run_dir / "eval" / "episodes.jsonl").write_text("\n".join(map(json.dumps, episodes)) + "\n")
+    (run_dir / "eval" / "summary.json").write_text("{}")
+    metrics = [{"kind": "episode", "step": s, "return": float(s)} for s in (5, 20, 35)]
+    (run_dir / "metrics.jsonl").write_text("\n".join(map(json.dumps, metrics)) + "\n")
+    (run_dir / "timings.json").write_text(json.dumps({"collect": 1.0, "train": 2.0}))
+    assert (encoder is not None) == (spec.agent == "hanoiworld")
+    return {**vars(spec), "ok": spec.task != "merge-fast" or spec.agent != "vqvae", "error": "x",
+            "wall_s": 0.0}  # fmt: skip
+
+
+def fake_encoder(task, budget):
+    return f"/encoders/{task}"
+
+
+def test_run_grid__runs_every_cell_once_and_skips_finished(tmp_path):
+    records = grid.run_grid(BUDGET, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    assert len(records) == 3 * 2 * 2
+    assert sum(not r["ok"] for r in records) == 2  # reported, the others went on
+    assert json.loads((tmp_path / "grid_status.json").read_text()) == records
+    again = grid.run_grid(BUDGET, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    assert again == []  # everything finished: nothing is rerun
+
+
+def test_collect_results_and_tables(tmp_path):
+    grid.run_grid(BUDGET, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    results = grid.collect_results(BUDGET, tmp_path)
+    cell = results["hanoiworld"]["highway-fast"]
+    assert cell["seeds"] == [0, 1] and cell["episodes"] == 4
+    # rewards 0, 1 (seed 0) and 10, 11 (seed 1): pooled mean 5.5, per-seed 0.5 and 10.5
+    assert cell["reward_paper"]["mean"] == pytest.approx(5.5)
+    assert cell["reward_paper"]["std"] == pytest.approx(np.std([0, 1, 10, 11]))
+    assert cell["reward_paper"]["per_seed"] == [0.5, 10.5]
+    assert results["dreamerv3"]["merge-fast"]["collision_rate"]["mean"] == 1.0
+    floors = tmp_path / "floors.json"
+    floor = {
+        "task": "highway-fast",
+        "policy": "idle",
+        "reward_mode": "paper",
+        "collision_rate": {"mean": 0.96, "std": 0.2},
+        "reward_paper": {"mean": 25.3, "std": 9.0},
+    }
+    floors.write_text(json.dumps([floor]))
+    path = grid.write_report("smoke", tmp_path, floors_path=floors)
+    assert path.exists() and (tmp_path / "learning_curves.png").stat().st_size > 0
+    table = grid.markdown_tables(results, BUDGET, grid.load_floors(floors, BUDGET.tasks))
+    assert "| hanoiworld | 0.000 ± 0.000 (seeds 0.000 / 0.000) |" in table
+    assert "5.50 ± 5.02 (seeds 0.50 / 10.50)" in table
+    assert "| floor: idle | 0.960 ± 0.200 | – |" in table
+    # Published numbers are labelled and sit under the fast variant of their task.
+    assert "| *published: hanoiworld* | 0.200 ± 0.400 | 0.970 ± 0.170 |" in table
+
+
+def test_budgets__paper_uses_the_papers_step_budgets():
+    paper = grid.BUDGETS["paper"]
+    assert paper.steps_for("hanoiworld") == 5000 and paper.steps_for("vqvae") == 100_000
+    assert paper.eval_episodes == 100 and paper.tasks == ("highway", "merge", "roundabout")
+    cpu = grid.BUDGETS["cpu"]
+    assert len({cpu.steps_for(a) for a in grid.AGENTS}) == 1  # equal for every agent
+    assert len(cpu.seeds) >= 3 and len(cpu.seeds) * cpu.eval_episodes >= 100
+
+
+def test_run_grid__rejects_unknown_agent(tmp_path):
+    with pytest.raises(ValueError, match="unknown agent"):
+        grid.run_grid(BUDGET, tmp_path, agents=("ppo",), run_fn=fake_run)
