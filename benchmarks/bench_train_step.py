@@ -204,6 +204,8 @@ def _profile(path: Path, timing: dict[str, Any], batch: dict, steps: int = 3) ->
         for _ in range(steps):
             state, metrics = compiled(state, batch, key)
             jax.block_until_ready(metrics)
+    # The optimised HLO names the trace's ops; benchmarks.profile_summary maps them to modules.
+    (path / "hlo.txt").write_text(compiled.as_text())
     print(f"# profile of {steps} steps written under {path}", file=sys.stderr)
 
 

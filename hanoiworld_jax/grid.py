@@ -166,6 +166,7 @@ def _run_one(spec: RunSpec, budget: Budget, out: str, encoder: str | None) -> di
     handler = logging.FileHandler(run_dir / "grid.log")
     logging.getLogger().addHandler(handler)
     logging.getLogger().setLevel(logging.INFO)
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax's per-save INFO lines
     start = time.perf_counter()
     try:
         cfg = train_config(spec, budget, Path(out), Path(encoder) if encoder else None)

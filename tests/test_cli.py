@@ -83,6 +83,7 @@ def test_cli__evaluate_twice_gives_identical_records(tmp_path):
         (("evaluate", "--task", "merge", "--action", "continuous"), "continuous"),
         (("train", "--task", "moon", "--preset", "debug"), "unknown task"),
         (("train", "--preset", "debug", "--encoder", "/nonexistent/bundle"), "does not exist"),
+        (("train", "--agent", "vqvae", "--action", "continuous"), "discrete actions only"),
         (("convert-vjepa2", "/nonexistent.pt", "/tmp/out-never"), "nonexistent"),
     ],
 )

@@ -16,25 +16,18 @@ from hanoiworld_jax.agents import vqvae
 from hanoiworld_jax.agents.config import ActionSpec
 from hanoiworld_jax.agents.registry import agent_module
 
+from .test_dreamerv3 import make_batch as dreamer_batch
 from .test_dreamerv3 import make_frames
 
 SPEC = ActionSpec(True, 5)
 
 
 def make_batch(cfg, seed):
-    rng = np.random.default_rng(seed)
-    shape = (cfg.batch_size, cfg.seq_len)
-    first = np.zeros(shape, bool)
-    first[:, 0] = True
-    first[0, shape[1] // 2] = True  # an episode boundary inside a window
-    return {
-        "frame": jnp.asarray(make_frames(rng, shape)),
-        "action": jnp.asarray(rng.integers(0, SPEC.size, shape), jnp.int32),
-        "reward": jnp.asarray(rng.normal(size=shape), jnp.float32),
-        "is_first": jnp.asarray(first),
-        "is_last": jnp.zeros(shape, bool),
-        "is_terminal": jnp.asarray(rng.random(shape) < 0.1),
-    }
+    """The pixel agent's test batch with an episode boundary inside the first window."""
+    batch = dreamer_batch(cfg, seed)
+    first = np.asarray(batch["is_first"]).copy()
+    first[0, cfg.seq_len // 2] = True
+    return {**batch, "is_first": jnp.asarray(first)}
 
 
 @pytest.fixture(scope="module")
