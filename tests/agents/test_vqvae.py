@@ -69,9 +69,10 @@ def test_world_model_loss__all_frames_path_traces(cfg):
 
     full = vqvae.make_agent(dataclasses.replace(cfg, vq_frames=0), SPEC)
     state = vqvae.init_state(full, jax.random.PRNGKey(0))
+    batch = make_batch(cfg, 0)  # built outside the trace: it uses numpy
     out = jax.eval_shape(
         lambda p: vqvae._world_model_loss(
-            full, p, state.params["codebook"], make_batch(cfg, 0), jax.random.PRNGKey(1)
+            full, p, state.params["codebook"], batch, jax.random.PRNGKey(1)
         ),
         state.params["world_model"],
     )
