@@ -176,6 +176,7 @@ def bench_config(task: str, workers: int, policy_name: str, args: argparse.Names
             encode=encode,
             store_frames=policy_name != "agent",
             policy_on_embed=policy_name == "agent",
+            clip_frames=bundle.clip_frames if policy_name == "agent" else 1,
         )
         startup_s = time.perf_counter() - t0
         windows: list[tuple[float, float]] = []

@@ -7,10 +7,12 @@ Lines:
   ``tiny`` and ``small`` at 64x64, ViT-L shapes (``vitl``) at 64x64 and 256x256, batch 1 and
   32. On a CPU, ViT-L at 256x256 runs batch 1 only (batch 32 is ~5 TFLOP per call) unless
   ``--allow-large-cpu``; the dropped combination is printed as a ``skipped`` line.
-- ``encoder/embed``: ``EncoderBundle.embed`` on uint8 frames ``[N, 64, 64, 3]`` with the result
-  fetched to the host (``np.asarray``), exactly as the collector calls it once per env step,
-  at N = 1 and 2. The bundle is ``--bundle PATH`` or one built in memory with random
-  parameters (``--bundle-backbone``, default ``tiny``, and the default head: E = 2048).
+- ``encoder/embed``: ``EncoderBundle.embed`` on uint8 clips ``[N, 2, 64, 64, 3]`` (previous +
+  current frame; still frames ``[N, 64, 64, 3]`` for a bundle with ``clip_frames`` 1, the same
+  cost since a still frame is repeated to fill the tubelet) with the result fetched to the host
+  (``np.asarray``), exactly as the collector calls it once per env step, at N = 1 and 2. The
+  bundle is ``--bundle PATH`` or one built in memory with random parameters
+  (``--bundle-backbone``, default ``tiny``, and the default head: E = 2048).
 
 Run: ``PYTHONPATH=. .venv/bin/python -m benchmarks.bench_encoder [--configs tiny,small,vitl]``.
 """
@@ -31,7 +33,6 @@ from benchmarks import common
 from hanoiworld_jax.encoder.bundle import EncoderBundle, jitted_embed_fn, load_bundle
 from hanoiworld_jax.encoder.config import HeadConfig, resolve_backbone_config
 from hanoiworld_jax.encoder.embed import token_grid
-from hanoiworld_jax.nets.jepa_head import JEPAHead
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 from hanoiworld_jax.vjepa2.model import VisionTransformer, count_params
 
@@ -48,19 +49,28 @@ def random_backbone(config: VJEPA2Config, seed: int = 0) -> Any:
     return init(jax.random.PRNGKey(seed))
 
 
-def random_bundle(backbone: str, head: HeadConfig, image_size: int = 64) -> EncoderBundle:
-    """An in-memory encoder bundle with random backbone and head parameters."""
+def random_bundle(
+    backbone: str, head: HeadConfig, image_size: int = 64, clip_frames: int = 2
+) -> EncoderBundle:
+    """An in-memory encoder bundle with random backbone and head parameters (two-frame clips
+    by default, as ``pretrain-encoder`` writes them)."""
     config = resolve_backbone_config(backbone)
     params = random_backbone(config)
     grid = token_grid(config, image_size)
     tokens = jnp.zeros((1, grid[0] * grid[1], config.width), jnp.float32)
     mask = jnp.zeros((1, grid[0] * grid[1]), bool)
-    module = JEPAHead(head.features, head.hidden)
+    module = head.module()
     head_params = jax.jit(lambda key: module.init(key, tokens, mask, grid)["params"])(
         jax.random.PRNGKey(1)
     )
     return EncoderBundle(
-        config, params, head, head_params, image_size, metadata={"random": True, "name": backbone}
+        config,
+        params,
+        head,
+        head_params,
+        image_size,
+        metadata={"random": True, "name": backbone},
+        clip_frames=clip_frames,
     )
 
 
@@ -135,13 +145,15 @@ def bench_embed(args: argparse.Namespace) -> None:
     jitted = jitted_embed_fn(bundle.backbone_config, bundle.head, bundle.image_size)
     rng = np.random.default_rng(0)
     for n in args.embed_batches:
-        frames = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+        clip = (2,) if bundle.clip_frames == 2 else ()
+        frames = rng.integers(0, 256, (n, *clip, 64, 64, 3), dtype=np.uint8)
         config = {
             "bundle": source,
             "backbone_width": bundle.backbone_config.width,
             "backbone_depth": bundle.backbone_config.depth,
             "image_size": bundle.image_size,
             "embed_dim": bundle.embed_dim,
+            "clip_frames": bundle.clip_frames,
             "n": n,
         }
         flops_jaxpr = common.jaxpr_flops(jax.make_jaxpr(jitted)(bundle.params, frames))

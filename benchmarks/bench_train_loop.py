@@ -102,6 +102,7 @@ def _make_bundle(path: Path, backbone: str, smoke: bool) -> Path:
         bundle.params["head"],
         bundle.image_size,
         metadata={"random": True, "benchmark": "bench_train_loop"},
+        clip_frames=bundle.clip_frames,
     )
 
 

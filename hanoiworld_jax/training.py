@@ -248,7 +248,11 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
 
     preset_name = RUN_PRESETS[cfg.preset].encoder_preset
     tag = f"_on_{checkpoint.resolve().name}" if checkpoint is not None else ""
-    out_dir = Path("runs") / "encoders" / f"{cfg.task}_{preset_name}{tag}_seed{cfg.seed}"
+    clip = ENCODER_PRESETS["default" if preset_name == "quick" else preset_name].clip_frames
+    # The clip length is in the name: bundles cached before two-frame clips (still frames)
+    # must not be picked up by a run that expects clips.
+    name = f"{cfg.task}_{preset_name}{tag}_clip{clip}_seed{cfg.seed}"
+    out_dir = Path("runs") / "encoders" / name
     bundle = out_dir / "bundle"
     if (bundle / "bundle.json").exists():
         log.info("reusing the encoder bundle %s", bundle)
@@ -292,9 +296,13 @@ class Observation:
     """The collector's ``frames [N, 64, 64, 3] -> [N, E]`` (the frozen encoder), or None."""
     bundle_path: str | None
     """The encoder bundle (HanoiWorld), recorded in config.json."""
+    clip_frames: int = 1
+    """Frames per encoder input (the bundle's): with 2, ``encode`` takes clips
+    ``[N, 2, 64, 64, 3]`` (previous, current frame) built by a ``FrameHistory``."""
 
     def frames_to_obs(self, frames: np.ndarray) -> np.ndarray:
-        """uint8 frames [N, 64, 64, 3] -> what the act function reads (as replay holds it)."""
+        """uint8 frames [N, 64, 64, 3] (clips [N, 2, 64, 64, 3] when ``clip_frames`` is 2)
+        -> what the act function reads (as replay holds it)."""
         if self.encode is None:
             return frames
         # Round to float16 as replay stores it, so acting sees what the world model learned on.
@@ -322,7 +330,13 @@ def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -
 
     path = Path(bundle_path) if bundle_path is not None else resolve_encoder(cfg)
     bundle = load_bundle(path)
-    return Observation("embed", ((bundle.embed_dim,), np.float16), bundle.embed, str(path))
+    return Observation(
+        "embed",
+        ((bundle.embed_dim,), np.float16),
+        bundle.embed,
+        str(path),
+        clip_frames=bundle.clip_frames,
+    )
 
 
 def build_agent(cfg: TrainConfig, obs: Observation):
@@ -410,8 +424,11 @@ class EvalAgentPolicy:
     """
 
     def __init__(self, agent: Any, act_fn: Any, params: Any, obs: Observation, key: Any) -> None:
+        from hanoiworld_jax.encoder.clips import FrameHistory
+
         self.agent, self.act_fn, self.params, self.obs = agent, act_fn, params, obs
         self.key = key
+        self.history = FrameHistory(obs.clip_frames)
         self.policy: AgentPolicy | None = None
         self.first = True
 
@@ -427,10 +444,12 @@ class EvalAgentPolicy:
             explore=False,
         )
         self.first = True
+        self.history.reset()
 
     def act(self, frame: np.ndarray, env: Any) -> Any:
         assert self.policy is not None, "reset() before act()"
-        obs = self.obs.frames_to_obs(np.asarray(frame)[None])
+        clip = self.history.clips(np.asarray(frame)[None], np.array([self.first]))
+        obs = self.obs.frames_to_obs(clip)
         action = self.policy(obs, np.array([self.first]))[0]
         self.first = False
         return int(action) if np.ndim(action) == 0 else np.asarray(action, np.float32)
@@ -529,6 +548,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         encode=obs.encode,
         store_frames=obs.key == "frame",
         policy_on_embed=obs.encode is not None,
+        clip_frames=obs.clip_frames,
     )
     logger = MetricsLogger(run_dir)
     steps_per_update = batch_size * seq_len / sched.train_ratio

@@ -7,7 +7,9 @@ Host entry points:
   spatial predictor against an EMA teacher, writes checkpoints, curves, metrics, the probe and
   the bundle. Configured by :class:`PretrainConfig` (presets in :data:`PRESETS`).
 - :func:`load_bundle`: the agent's one-argument loader; ``bundle.embed(frames uint8
-  [N, 64, 64, 3]) -> float32 [N, bundle.embed_dim]``.
+  [N, 64, 64, 3]) -> float32 [N, bundle.embed_dim]``, or clips ``[N, 2, 64, 64, 3]``
+  ``(o_{t-1}, o_t)`` for a bundle with ``clip_frames == 2`` (the default; built by
+  :class:`FrameHistory` for streams and :func:`clip_batch` for datasets).
 
 Device code lives in :mod:`~hanoiworld_jax.encoder.masking`, :mod:`~hanoiworld_jax.encoder.steps`
 and :mod:`~hanoiworld_jax.encoder.embed`; the modules importing gymnasium/highway-env do so
@@ -20,6 +22,7 @@ from hanoiworld_jax.encoder.bundle import (
     load_bundle,
     save_bundle,
 )
+from hanoiworld_jax.encoder.clips import FrameHistory, clip_batch
 from hanoiworld_jax.encoder.config import (
     PRESETS,
     BackboneTrainConfig,
@@ -36,10 +39,12 @@ __all__ = [
     "BackboneTrainConfig",
     "EncoderBundle",
     "EncoderBundleError",
+    "FrameHistory",
     "FrameSet",
     "HeadConfig",
     "HeadTrainConfig",
     "PretrainConfig",
+    "clip_batch",
     "collect_frames",
     "linear_probe",
     "load_bundle",

@@ -4,14 +4,16 @@ Layout of a bundle directory::
 
     bundle/
       bundle.json     {"format": "hanoiworld-encoder-bundle", "version": 1, "embed_dim": E,
-                       "image_size": S, "token_grid": [h, w], "head": {...HeadConfig...},
-                       "metadata": {...}}
+                       "image_size": S, "clip_frames": 1 | 2, "token_grid": [h, w],
+                       "head": {...HeadConfig...}, "metadata": {...}}
       backbone/       the frozen backbone, written by hanoiworld_jax.vjepa2.save
       head.msgpack    the student head's parameters (bottleneck, spatial predictor, mask token)
 
 It is written into a temporary sibling directory and renamed into place, so a crash never leaves
 a half-written bundle. :func:`load_bundle` gives an :class:`EncoderBundle` whose ``embed`` is
-the jitted batched embedding collectors call once per environment step.
+the jitted batched embedding collectors call once per environment step. ``clip_frames`` says
+what one input is: a still frame (1) or the clip ``(o_{t-1}, o_t)`` (2, see
+:mod:`~hanoiworld_jax.encoder.clips`); bundles written before the field existed are 1.
 """
 
 from __future__ import annotations
@@ -28,9 +30,9 @@ import numpy as np
 from flax import serialization
 
 from hanoiworld_jax.atomic import atomic_directory
+from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import HeadConfig
 from hanoiworld_jax.encoder.embed import make_embed_fn, token_grid
-from hanoiworld_jax.nets.jepa_head import JEPAHead
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 
@@ -49,7 +51,7 @@ def head_param_shapes(head: HeadConfig, backbone_width: int, grid: tuple[int, in
     """Shape tree of :class:`JEPAHead` params (computed with ``jax.eval_shape``)."""
     tokens = jax.ShapeDtypeStruct((1, grid[0] * grid[1], backbone_width), jnp.float32)
     mask = jax.ShapeDtypeStruct((1, grid[0] * grid[1]), jnp.bool_)
-    module = JEPAHead(head.features, head.hidden)
+    module = head.module()
     variables = jax.eval_shape(
         lambda t, m: module.init(jax.random.key(0), t, m, grid), tokens, mask
     )
@@ -64,6 +66,7 @@ def save_bundle(
     head_params: Mapping[str, Any],
     image_size: int,
     metadata: Mapping[str, Any] | None = None,
+    clip_frames: int = 1,
 ) -> Path:
     """Writes an encoder bundle atomically (temporary directory + rename).
 
@@ -75,6 +78,7 @@ def save_bundle(
         head_params: the student :class:`JEPAHead` params.
         image_size: backbone input side in pixels.
         metadata: JSON-serialisable extras (task, steps, probe numbers, ...).
+        clip_frames: frames per encoder input (1 still frame, 2 previous + current).
 
     Returns:
         The bundle path.
@@ -84,6 +88,7 @@ def save_bundle(
         EncoderBundleError: ``path`` exists and is not an encoder bundle.
     """
     path = Path(path)
+    check_clip_frames(clip_frames, backbone_config.tubelet_size)
     grid = token_grid(backbone_config, image_size)
     problems = vjepa2_io.check_param_tree(
         head_params, head_param_shapes(head, backbone_config.width, grid)
@@ -100,6 +105,7 @@ def save_bundle(
         "version": BUNDLE_VERSION,
         "embed_dim": head.embed_dim(),
         "image_size": int(image_size),
+        "clip_frames": int(clip_frames),
         "token_grid": list(grid),
         "head": head.to_dict(),
         "metadata": dict(metadata or {}),
@@ -134,6 +140,8 @@ class EncoderBundle:
         backbone_config: backbone architecture.
         head: head architecture and pooling.
         image_size: backbone input side in pixels.
+        clip_frames: frames per input: 1 (``embed`` takes still frames ``[N, H, W, 3]``) or
+            2 (clips ``[N, 2, H, W, 3]`` = ``(o_{t-1}, o_t)``).
         params: ``{"backbone": ..., "head": ...}`` device arrays.
         metadata: the bundle's metadata dict.
     """
@@ -147,8 +155,10 @@ class EncoderBundle:
         image_size: int,
         metadata: Mapping[str, Any] | None = None,
         path: Path | None = None,
+        clip_frames: int = 1,
     ) -> None:
         self.path = path
+        self.clip_frames = check_clip_frames(clip_frames, backbone_config.tubelet_size)
         self.backbone_config = backbone_config
         self.head = head
         self.image_size = int(image_size)
@@ -161,12 +171,23 @@ class EncoderBundle:
         """E, the length of one frame's embedding."""
         return self.head.embed_dim()
 
+    @property
+    def input_shape(self) -> str:
+        """What one ``embed`` call takes, in words (for messages)."""
+        if self.clip_frames == 1:
+            return "[N, H, W, 3]"
+        return "[N, 2, H, W, 3] clips (previous frame, current frame)"
+
     def embed(self, frames: Any) -> jax.Array:
-        """Embeds a batch of frames.
+        """Embeds a batch of frames (clip_frames 1) or clips (clip_frames 2).
 
         Args:
-            frames: ``[N, H, W, 3]`` uint8 RGB (NumPy or JAX); resized to ``image_size`` on
-                device when ``H, W`` differ.
+            frames: uint8 RGB (NumPy or JAX): ``[N, H, W, 3]`` still frames when
+                ``clip_frames == 1``; ``[N, 2, H, W, 3]`` clips ``(o_{t-1}, o_t)`` when
+                ``clip_frames == 2`` (build them with
+                :func:`~hanoiworld_jax.encoder.clips.clip_batch` or
+                :class:`~hanoiworld_jax.encoder.clips.FrameHistory`). Resized to
+                ``image_size`` on device when ``H, W`` differ.
 
         Returns:
             ``[N, embed_dim]`` float32 (a device array; ``np.asarray`` it on the host).
@@ -178,13 +199,24 @@ class EncoderBundle:
         shape = tuple(getattr(frames, "shape", ()))
         if dtype != np.uint8:
             raise ValueError(
-                f"frames must be uint8 RGB [N, H, W, 3], got dtype {dtype}; pass the raw "
+                f"frames must be uint8 RGB {self.input_shape}, got dtype {dtype}; pass the raw "
                 "environment frames (embed normalises them itself)"
             )
-        if len(shape) != 4 or shape[-1] != 3 or shape[0] < 1:
+        expected_ndim = 4 if self.clip_frames == 1 else 5
+        if (
+            len(shape) != expected_ndim
+            or shape[-1] != 3
+            or shape[0] < 1
+            or (self.clip_frames == 2 and shape[1] != 2)
+        ):
+            hint = (
+                "add a batch axis with frames[None] for a single frame"
+                if self.clip_frames == 1
+                else "this bundle encodes two-frame clips: build them with "
+                "hanoiworld_jax.encoder.clips.FrameHistory (streams) or clip_batch (datasets)"
+            )
             raise ValueError(
-                f"frames must be [N, H, W, 3] with N >= 1, got shape {shape}; add a batch axis "
-                "with frames[None] for a single frame"
+                f"frames must be {self.input_shape} with N >= 1, got shape {shape}; {hint}"
             )
         return self._embed(self.params, frames)
 
@@ -193,7 +225,7 @@ class EncoderBundle:
         every call has the same shape and the embed compiles once.
 
         Args:
-            frames: ``[N, H, W, 3]`` uint8.
+            frames: ``[N, ...]`` uint8, what :meth:`embed` takes.
             chunk: frames per call.
 
         Returns:
@@ -247,7 +279,8 @@ def load_bundle(path: str | Path) -> EncoderBundle:
         path: the bundle directory.
 
     Returns:
-        An :class:`EncoderBundle`; ``bundle.embed(frames uint8 [N, 64, 64, 3])`` gives
+        An :class:`EncoderBundle`; ``bundle.embed(frames uint8 [N, 64, 64, 3])`` (or clips
+        ``[N, 2, 64, 64, 3]`` when ``bundle.clip_frames == 2``) gives
         ``float32 [N, bundle.embed_dim]``.
 
     Raises:
@@ -259,6 +292,7 @@ def load_bundle(path: str | Path) -> EncoderBundle:
     try:
         head = HeadConfig.from_dict(meta["head"])
         image_size = int(meta["image_size"])
+        clip_frames = int(meta.get("clip_frames", 1))  # bundles before the field: still frames
     except (KeyError, TypeError, ValueError) as err:
         raise EncoderBundleError(
             f"{path / BUNDLE_FILE} holds an invalid head config: {err}"
@@ -268,6 +302,10 @@ def load_bundle(path: str | Path) -> EncoderBundle:
     except vjepa2_io.BundleError as err:
         raise EncoderBundleError(f"bad backbone in encoder bundle {path}: {err}") from None
     config = backbone.config
+    try:
+        check_clip_frames(clip_frames, config.tubelet_size)
+    except ValueError as err:
+        raise EncoderBundleError(f"{path / BUNDLE_FILE}: {err}") from None
     grid = token_grid(config, image_size)
     if list(grid) != list(meta.get("token_grid", grid)):
         raise EncoderBundleError(
@@ -302,4 +340,5 @@ def load_bundle(path: str | Path) -> EncoderBundle:
         image_size,
         metadata=meta.get("metadata", {}),
         path=path,
+        clip_frames=clip_frames,
     )

@@ -1,9 +1,11 @@
 """Frame preprocessing and the pure embedding function (device world).
 
-``embed(frames uint8 [N, H, W, 3]) -> float32 [N, E]`` is: scale to [0, 1], normalise with the
-ImageNet mean/std (what V-JEPA 2 was trained with), resize to the backbone's input size when it
-differs, encode with the frozen backbone (one frame repeated to fill a tubelet), project with
-the student bottleneck, run the spatial predictor on the full (unmasked) token grid and pool.
+``embed(clips uint8 [N, H, W, 3] or [N, 2, H, W, 3]) -> float32 [N, E]`` is: scale to [0, 1],
+normalise with the ImageNet mean/std (what V-JEPA 2 was trained with), resize to the backbone's
+input size when it differs, encode with the frozen backbone (a still frame is repeated to fill
+a tubelet; a two-frame clip ``(o_{t-1}, o_t)`` is one real tubelet, see
+:mod:`~hanoiworld_jax.encoder.clips`), project with the student bottleneck, run the spatial
+predictor on the full (unmasked) token grid and pool.
 """
 
 from __future__ import annotations
@@ -29,24 +31,29 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def preprocess_frames(frames: Array, image_size: int) -> Array:
-    """uint8 frames -> normalised single-frame video for the backbone.
+    """uint8 frames or clips -> normalised video for the backbone.
 
     Args:
-        frames: ``[B, H, W, 3]`` uint8 RGB.
+        frames: ``[B, H, W, 3]`` uint8 RGB still frames, or ``[B, T, H, W, 3]`` clips.
         image_size: backbone input side S; frames are bilinearly resized to S x S if needed.
 
     Returns:
-        ``[B, 1, S, S, 3]`` float32, ``((x / 255) - mean) / std`` per channel.
+        ``[B, T, S, S, 3]`` float32 (T = 1 for still frames), ``((x / 255) - mean) / std`` per
+        channel.
     """
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ValueError(f"frames must be [B, H, W, 3] RGB, got shape {frames.shape}")
+    if frames.ndim not in (4, 5) or frames.shape[-1] != 3:
+        raise ValueError(
+            f"frames must be [B, H, W, 3] or clips [B, T, H, W, 3] RGB, got shape {frames.shape}"
+        )
     x = frames.astype(jnp.float32) / 255.0
     x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
-    batch, height, width, _ = x.shape
+    if x.ndim == 4:
+        x = x[:, None]
+    batch, time, height, width, _ = x.shape
     if (height, width) != (image_size, image_size):
         # Resize after normalisation: it is linear per channel, so the order does not matter.
-        x = jax.image.resize(x, (batch, image_size, image_size, 3), method="bilinear")
-    return x[:, None]
+        x = jax.image.resize(x, (batch, time, image_size, image_size, 3), method="bilinear")
+    return x
 
 
 def token_grid(backbone_config: VJEPA2Config, image_size: int) -> tuple[int, int]:
@@ -76,12 +83,13 @@ def make_embed_fn(
 
     Returns:
         ``embed(params, frames) -> [B, E] float32`` with ``params = {"backbone": ...,
-        "head": ...}`` and ``frames [B, H, W, 3] uint8``.
+        "head": ...}`` and ``frames`` uint8 still frames ``[B, H, W, 3]`` or clips
+        ``[B, T, H, W, 3]`` (T = 1 or the tubelet size: one temporal token).
     """
     grid = token_grid(backbone_config, image_size)
     check_pooling(head, grid)
     backbone = VisionTransformer(backbone_config)
-    jepa_head = JEPAHead(features=head.features, hidden=head.hidden)
+    jepa_head = head.module()
 
     def embed(params: Params, frames: Array) -> Array:
         video = preprocess_frames(frames, image_size)

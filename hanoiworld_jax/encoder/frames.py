@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hanoiworld_jax.encoder.clips import clip_batch
+
 LEADER_RANGE = 40.0
 """Metres; leader distances are clipped here. At highway scaling (1.25 px/m, ego at a quarter
 of the 64 px frame) about 38 m ahead of the ego is in view, so farther leaders are invisible."""
@@ -67,6 +69,12 @@ class FrameSet:
             episode=self.episode[index],
             labels={k: v[index] for k, v in self.labels.items()},
         )
+
+    def clips(self, clip_frames: int, index: np.ndarray | None = None) -> np.ndarray:
+        """Encoder inputs of the frames at ``index`` (all when None): ``[M, H, W, 3]`` for
+        ``clip_frames`` 1, ``[M, 2, H, W, 3]`` ``(o_{t-1}, o_t)`` for 2 (the frame itself at an
+        episode's first frame); see :func:`hanoiworld_jax.encoder.clips.clip_batch`."""
+        return clip_batch(self.frames, self.episode, clip_frames, index)
 
     def split_episodes(self, holdout_fraction: float, seed: int) -> tuple[FrameSet, FrameSet]:
         """Splits by whole episodes (no temporal leakage): ``(train, held_out)``.

@@ -240,7 +240,10 @@ class Collector:
             and ``embed`` iff ``encode`` is given.
         seed: base seed; env i's k-th episode resets with ``seed + i + N * k``.
         encode: optional ``frames [N, H, W, 3] uint8 -> embeddings [N, E]``, called once per
-            step; its output is stored as ``embed`` float16.
+            step; its output is stored as ``embed`` float16. With ``clip_frames=2`` it gets
+            clips ``[N, 2, H, W, 3]`` = (previous frame, current frame) instead, the current
+            frame twice at an episode's first step.
+        clip_frames: frames per encoder input, 1 or 2 (the encoder bundle's ``clip_frames``).
         store_frames: store the frames as ``frame``.
         subprocess: run envs in worker processes; default (None) when N > 1.
         max_restarts: total worker restarts allowed before collection fails.
@@ -265,6 +268,7 @@ class Collector:
         streams: Sequence[int] | None = None,
         policy_on_embed: bool = False,
         worker_timeout_s: float | None = 120.0,
+        clip_frames: int = 1,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
@@ -274,6 +278,10 @@ class Collector:
         self.seed = int(seed)
         self.queue = queue
         self.encode = encode
+        # Host import kept local: the encoder package's clip builder is NumPy only.
+        from hanoiworld_jax.encoder.clips import FrameHistory
+
+        self._history = FrameHistory(clip_frames)
         self.store_frames = store_frames
         self.policy_on_embed = policy_on_embed
         self.max_restarts = int(max_restarts)
@@ -472,7 +480,7 @@ class Collector:
             is_first = self._is_first.copy()
             embed = None
             if self.encode is not None:
-                embed = np.asarray(self.encode(obs))
+                embed = np.asarray(self.encode(self._history.clips(obs, is_first)))
                 if embed.ndim < 1 or embed.shape[0] != n:
                     raise ValueError(
                         f"encode returned shape {embed.shape} for {n} frames; it must return "

@@ -162,3 +162,53 @@ def test_save_bundle__refuses_to_replace_a_foreign_directory(tmp_path):
     with pytest.raises(bundle_lib.EncoderBundleError, match="refusing"):
         bundle_lib.save_bundle(tmp_path / "data", DEBUG_BACKBONE, backbone, HEAD, head, 64)
     assert (tmp_path / "data" / "keep.txt").exists()
+
+
+def test_preprocess_frames__keeps_the_time_axis_of_clips():
+    clips = jnp.zeros((3, 2, 32, 32, 3), jnp.uint8).at[:, 1].set(255)
+    out = preprocess_frames(clips, 64)
+    chex.assert_shape(out, (3, 2, 64, 64, 3))
+    white = (1.0 - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)
+    np.testing.assert_allclose(out[1, 1, 7, 9], white, rtol=1e-5)
+    np.testing.assert_allclose(out[1, 0, 7, 9], -np.array(IMAGENET_MEAN) / IMAGENET_STD, rtol=1e-5)
+
+
+def test_embed__two_frame_clips_see_motion_and_a_repeated_frame_is_the_still_frame():
+    backbone, head = _parts()
+    clip_encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64, clip_frames=2)
+    still_encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    frames = _frames(3, seed=4)
+    repeated = np.stack([frames, frames], axis=1)
+    # (o_t, o_t) is exactly what a still frame is: the backbone repeats it to fill the tubelet.
+    np.testing.assert_allclose(
+        np.asarray(clip_encoder.embed(repeated)), np.asarray(still_encoder.embed(frames)), atol=1e-5
+    )
+    moved = np.stack([np.roll(frames, 3, axis=2), frames], axis=1)
+    assert not np.allclose(clip_encoder.embed(moved), clip_encoder.embed(repeated), atol=1e-4)
+
+
+def test_embed__clip_bundle_rejects_still_frames_naming_the_clip_builders():
+    backbone, head = _parts()
+    encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64, clip_frames=2)
+    with pytest.raises(ValueError, match=r"\[N, 2, H, W, 3\].*FrameHistory"):
+        encoder.embed(_frames(2))
+    with pytest.raises(ValueError, match="FrameHistory"):
+        encoder.embed(np.zeros((2, 3, 64, 64, 3), np.uint8))
+    with pytest.raises(ValueError, match="clip_frames must be 1"):
+        bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64, clip_frames=3)
+
+
+def test_bundle__clip_frames_round_trip_and_old_bundles_read_as_still_frames(tmp_path):
+    backbone, head = _parts()
+    path = bundle_lib.save_bundle(
+        tmp_path / "bundle", DEBUG_BACKBONE, backbone, HEAD, head, 64, clip_frames=2
+    )
+    assert bundle_lib.load_bundle(path).clip_frames == 2
+    meta = json.loads((path / bundle_lib.BUNDLE_FILE).read_text())
+    del meta["clip_frames"]  # as written before the field existed
+    (path / bundle_lib.BUNDLE_FILE).write_text(json.dumps(meta))
+    assert bundle_lib.load_bundle(path).clip_frames == 1
+    meta["clip_frames"] = 4
+    (path / bundle_lib.BUNDLE_FILE).write_text(json.dumps(meta))
+    with pytest.raises(bundle_lib.EncoderBundleError, match="clip_frames"):
+        bundle_lib.load_bundle(path)

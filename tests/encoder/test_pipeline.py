@@ -90,7 +90,8 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     assert encoder.embed_dim == 2 * 2 * 16
     assert encoder.metadata["probe"] == probe
     # embed_many pads to the probe's chunk size: reuses the probe's compiled embed.
-    embeddings = encoder.embed_many(fake_road_frames(3, seed=1).frames)
+    assert encoder.clip_frames == cfg.clip_frames == 2  # the default: (o_{t-1}, o_t) clips
+    embeddings = encoder.embed_many(fake_road_frames(3, seed=1).clips(encoder.clip_frames))
     assert embeddings.shape == (3, 64) and np.isfinite(embeddings).all()
 
 

@@ -241,3 +241,29 @@ def test_collector__worker_that_fails_to_start_raises_at_once():
     env_fn = functools.partial(CountingEnv, fail_on_init=True)
     with pytest.raises(RuntimeError, match="failed to start(.|\n)*fail_on_init"):
         Collector(env_fn, 1, None, seed=0, subprocess=True, max_restarts=5)
+
+
+def test_collector__clip_frames_2_encodes_previous_and_current_frame():
+    clips = []
+
+    def encode(frames: np.ndarray) -> np.ndarray:
+        clips.append(frames.copy())
+        return np.zeros((len(frames), 8), np.float32)
+
+    queue = TransitionQueue(100, 2, transition_spec(embed_dim=8), seed=0)
+    with Collector(
+        CountingEnv, 2, queue, seed=0, encode=encode, subprocess=False, clip_frames=2
+    ) as collector:
+        collector.collect(policy, 6)
+        collector.collect(policy, 6)  # the history carries over between collect calls
+    clips = np.stack(clips)  # [T, N, 2, 64, 64, 3]
+    assert clips.shape == (12, 2, 2, 64, 64, 3)
+    for stream in range(2):
+        got = queue.read_stream(stream)
+        t, seed = got["frame"][:, 0, 0, 0], got["frame"][:, 0, 0, 1]
+        assert got["is_first"][1:].any(), "the test needs an episode boundary"
+        # Current frame = the stored frame; previous = the step before, or itself at a start.
+        np.testing.assert_array_equal(clips[:, stream, 1], got["frame"])
+        prev_t = np.where(got["is_first"], t, np.roll(t, 1))
+        np.testing.assert_array_equal(clips[:, stream, 0, 0, 0, 0], prev_t)
+        np.testing.assert_array_equal(clips[:, stream, 0, 0, 0, 1], seed)
