@@ -14,8 +14,10 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Literal
 
+from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.masking import LONG_RANGE, SHORT_RANGE, MultiBlockSpec
 from hanoiworld_jax.losses.jepa import EncoderLossScales
+from hanoiworld_jax.nets.jepa_head import JEPAHead
 from hanoiworld_jax.vjepa2.configs import CONFIGS, VJEPA2Config, get_config
 
 DEBUG_BACKBONE = VJEPA2Config(
@@ -105,6 +107,9 @@ class HeadConfig:
     """D: bottleneck width and spatial-predictor output channels (128 in the paper)."""
     hidden: int = 128
     """Channels of the spatial predictor's 3x3 convolutions."""
+    residual: bool = False
+    """Residual spatial predictor: output = bottleneck tokens + convolutions (the paper's plain
+    conv stack when False)."""
     pooling: Literal["grid", "mean"] = "grid"
     """How the spatial predictor's [h, w, D] output becomes one vector: "grid" average-pools
     to `pool_grid` cells and flattens, "mean" averages all tokens (E = D)."""
@@ -117,6 +122,10 @@ class HeadConfig:
             raise ValueError(f"HeadConfig.pooling must be 'grid' or 'mean', got {self.pooling!r}")
         if len(self.pool_grid) != 2 or any(int(g) < 1 for g in self.pool_grid):
             raise ValueError(f"HeadConfig.pool_grid must be two ints >= 1, got {self.pool_grid}")
+
+    def module(self) -> JEPAHead:
+        """The student head module of this architecture."""
+        return JEPAHead(features=self.features, hidden=self.hidden, residual=self.residual)
 
     def embed_dim(self) -> int:
         """E, the length of one frame's embedding."""
@@ -196,6 +205,10 @@ class PretrainConfig:
     image_size: int = 64
     """Backbone input resolution in pixels; frames are resized to it when they differ
     (e.g. 256 for released V-JEPA 2 weights)."""
+    clip_frames: int = 2
+    """Frames per encoder input: 2 encodes each frame with the one before it, (o_{t-1}, o_t), as
+    one V-JEPA 2 tubelet, so motion (ego speed) is visible in the embedding; 1 repeats the frame
+    in time (a still image: speed is invisible in an ego-centred view)."""
     backbone_steps: int = 200
     """Optimizer steps of V-JEPA backbone pretraining (0 keeps the random initialisation)."""
     head_steps: int = 200
@@ -215,12 +228,18 @@ class PretrainConfig:
     """Teacher bottleneck EMA momentum of the head stage (paper: 0.996)."""
     features: int = 128
     """Bottleneck width D."""
+    residual_head: bool = False
+    """Residual spatial predictor (bottleneck tokens + convolutions) instead of the paper's
+    plain 3x3-3x3-1x1 conv stack."""
     pooling: Literal["grid", "mean"] = "grid"
     """Embedding pooling: "grid" (average-pool to `pool_grid`, flatten) or "mean"."""
     pool_grid: tuple[int, int] = (4, 4)
     """Pooled grid for "grid" pooling (4x4x128 -> E = 2048)."""
     probe: bool = True
     """Fit a ridge-regression probe (speed, lane, leader distance) and write probe.json."""
+    probe_random_encoders: int = 3
+    """Randomly initialised encoders (seeds) the trained one is compared with in the probe;
+    probe.json reports each and their mean."""
     holdout_fraction: float = 0.2
     """Fraction of episodes held out from encoder training and probe fitting (probe test set)."""
     checkpoint_every: int = 100
@@ -238,7 +257,7 @@ class PretrainConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "backbone_lr", "head_lr", "features", "image_size")
-        _positive(self, "checkpoint_every", "log_every")
+        _positive(self, "checkpoint_every", "log_every", "probe_random_encoders")
         _non_negative(self, "backbone_steps")
         _positive(self, "head_steps")
         if self.frame_dir is None and self.frames < 2 * self.batch_size:
@@ -252,6 +271,7 @@ class PretrainConfig:
                 f"PretrainConfig.backbone_masks must be a non-empty subset of "
                 f"{sorted(MASK_GENERATORS)}, got {self.backbone_masks}"
             )
+        check_clip_frames(self.clip_frames)
         if not self.policies:
             raise ValueError("PretrainConfig.policies needs at least one scripted policy name")
         if not 0.0 < self.holdout_fraction < 1.0:
@@ -270,6 +290,7 @@ class PretrainConfig:
         return HeadConfig(
             features=self.features,
             hidden=self.features,
+            residual=self.residual_head,
             pooling=self.pooling,
             pool_grid=self.pool_grid,
         )

@@ -27,9 +27,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from hanoiworld_jax.encoder.bundle import EncoderBundle, save_bundle
+from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import PretrainConfig, resolve_backbone_config
 from hanoiworld_jax.encoder.frames import LABEL_KEYS, FrameSet, collect_frames, load_frame_dir
-from hanoiworld_jax.encoder.probe import linear_probe
+from hanoiworld_jax.encoder.probe import linear_probe, mean_scores, pixel_features
 from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 from hanoiworld_jax.vjepa2.model import VisionTransformer
@@ -149,12 +150,12 @@ def _train_stage(
     out: Path,
     init_state: Callable[[], Any],
     step_fn: Callable[[Any, np.ndarray], tuple[Any, dict[str, Any]]],
-    frames: np.ndarray,
+    frames: FrameSet,
     num_steps: int,
     batch_size: int,
     log: MetricsLog,
 ) -> Any:
-    """Generic loop: sample a batch, step, log every N, checkpoint every M (orbax).
+    """Generic loop: sample a batch of clips, step, log every N, checkpoint every M (orbax).
 
     The state comes from the stage's latest checkpoint when resuming (restored against the
     abstract shapes of ``init_state``, so nothing is initialised or compiled for it), else from
@@ -183,7 +184,8 @@ def _train_stage(
         for step in range(start, num_steps):
             # Per-step host RNG from (seed, stage, step): a resumed run draws the same batches.
             rng = np.random.default_rng((cfg.seed, stage_id, step))
-            batch = frames[rng.integers(0, len(frames), size=batch_size)]
+            index = rng.integers(0, len(frames), size=batch_size)
+            batch = frames.clips(cfg.clip_frames, index)
             state, metrics = step_fn(state, batch)
             done = step + 1
             if done % cfg.log_every == 0 or done == num_steps:
@@ -227,33 +229,53 @@ def _random_encoder(
         init = jax.jit(VisionTransformer(backbone_config).init)
         backbone_params = init(key_backbone, video)["params"]
     head_params = init_head(key_head).params
-    return EncoderBundle(backbone_config, backbone_params, cfg.head, head_params, cfg.image_size)
+    return EncoderBundle(
+        backbone_config,
+        backbone_params,
+        cfg.head,
+        head_params,
+        cfg.image_size,
+        clip_frames=cfg.clip_frames,
+    )
 
 
 def _probe(
     cfg: PretrainConfig,
     trained: EncoderBundle,
-    random: EncoderBundle,
+    randoms: list[EncoderBundle],
     train: FrameSet,
     test: FrameSet,
 ) -> dict[str, Any]:
+    """probe.json: the trained encoder, the random encoders (mean and each) and pixels."""
     missing = [k for k in LABEL_KEYS if k not in train.labels or k not in test.labels]
     if missing:
         return {"skipped": f"frames carry no probe labels {missing} (a frame folder without them)"}
-    result: dict[str, Any] = {}
-    for name, encoder in (("trained", trained), ("random", random)):
-        t0 = time.perf_counter()
-        train_x = encoder.embed_many(train.frames)
-        test_x = encoder.embed_many(test.frames)
-        embed_s = time.perf_counter() - t0
-        scores = linear_probe(
+    train_clips, test_clips = train.clips(cfg.clip_frames), test.clips(cfg.clip_frames)
+
+    def score(train_x: np.ndarray, test_x: np.ndarray) -> dict[str, Any]:
+        return linear_probe(
             train_x, train.labels, test_x, test.labels, train_episode=train.episode, seed=cfg.seed
         )
+
+    def score_encoder(encoder: EncoderBundle) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        train_x, test_x = encoder.embed_many(train_clips), encoder.embed_many(test_clips)
+        embed_s = time.perf_counter() - t0
+        scores = score(train_x, test_x)
         scores["embed_frames_per_s"] = round((len(train) + len(test)) / embed_s, 1)
-        result[name] = scores
-    result["embed_dim"] = trained.embed_dim
-    result["held_out_episodes"] = int(len(np.unique(test.episode)))
-    return result
+        return scores
+
+    per_seed = [score_encoder(encoder) for encoder in randoms]
+    return {
+        "trained": score_encoder(trained),
+        "random": mean_scores(per_seed),
+        "random_seeds": per_seed,
+        # No encoder at all: how much of each label a linear map of the pixels already has.
+        "pixels": score(pixel_features(train_clips), pixel_features(test_clips)),
+        "embed_dim": trained.embed_dim,
+        "clip_frames": cfg.clip_frames,
+        "held_out_episodes": int(len(np.unique(test.episode))),
+    }
 
 
 def pretrain_encoder(cfg: PretrainConfig) -> Path:
@@ -298,9 +320,11 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
     if cfg.backbone_checkpoint is not None:
         backbone, backbone_params = vjepa2_io.load(cfg.backbone_checkpoint)
         backbone_config = backbone.config
+        check_clip_frames(cfg.clip_frames, backbone_config.tubelet_size)
         backbone_source = f"converted checkpoint {cfg.backbone_checkpoint}"
     else:
         backbone_config = resolve_backbone_config(cfg.backbone)
+        check_clip_frames(cfg.clip_frames, backbone_config.tubelet_size)
         init_bb, step_bb = make_backbone_step(backbone_config, cfg.backbone_train, cfg.image_size)
         if cfg.backbone_steps == 0:
             state_bb = init_bb(key_backbone)  # the random initialisation, kept frozen
@@ -315,7 +339,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
                 out,
                 lambda: init_bb(key_backbone),
                 lambda s, b: jit_bb(s, b, key_bb_steps),
-                train.frames,
+                train,
                 cfg.backbone_steps,
                 cfg.batch_size,
                 log,
@@ -335,7 +359,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         out,
         lambda: init_head(key_head),
         lambda s, b: jit_head(s, backbone_params, b, key_head_steps),
-        train.frames,
+        train,
         cfg.head_steps,
         cfg.batch_size,
         log,
@@ -354,13 +378,23 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         )
 
     trained = EncoderBundle(
-        backbone_config, backbone_params, cfg.head, state_head.params, cfg.image_size
+        backbone_config,
+        backbone_params,
+        cfg.head,
+        state_head.params,
+        cfg.image_size,
+        clip_frames=cfg.clip_frames,
     )
     probe: dict[str, Any] = {"skipped": "probe disabled (probe=False)"}
     if cfg.probe:
         t0 = time.perf_counter()
-        random_encoder = _random_encoder(cfg, backbone_config, init_head, init_bb, key_random)
-        probe = _probe(cfg, trained, random_encoder, train, held_out)
+        randoms = [
+            _random_encoder(
+                cfg, backbone_config, init_head, init_bb, jax.random.fold_in(key_random, i)
+            )
+            for i in range(cfg.probe_random_encoders)
+        ]
+        probe = _probe(cfg, trained, randoms, train, held_out)
         timings["probe_s"] = time.perf_counter() - t0
     (out / "probe.json").write_text(json.dumps(probe, indent=2) + "\n")
 
@@ -387,4 +421,5 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
             "probe": probe,
             "seed": cfg.seed,
         },
+        clip_frames=cfg.clip_frames,
     )

@@ -82,6 +82,36 @@ class RidgePath:
         return xs @ self.weights(lam) + self.y_mean
 
 
+def pixel_features(clips: np.ndarray) -> np.ndarray:
+    """The probe's no-encoder reference: pixels, 2x2 block-averaged, flattened.
+
+    Args:
+        clips: ``[N, H, W, 3]`` or ``[N, T, H, W, 3]`` uint8 (H, W even).
+
+    Returns:
+        ``[N, T * H/2 * W/2 * 3]`` float32 in [0, 1].
+    """
+    x = np.asarray(clips, np.float32) / 255.0
+    if x.ndim == 4:
+        x = x[:, None]
+    n, t, h, w, c = x.shape
+    x = x.reshape(n, t, h // 2, 2, w // 2, 2, c).mean(axis=(3, 5))
+    return x.reshape(n, -1)
+
+
+RANDOM_KEYS = ("speed_r2", "leader_distance_r2", "lane_accuracy")
+"""Scores averaged over the random encoders in probe.json."""
+
+
+def mean_scores(per_seed: list[dict]) -> dict:
+    """Mean of :data:`RANDOM_KEYS` over several probe results, with each seed's values."""
+    out: dict = {k: float(np.mean([r[k] for r in per_seed])) for k in RANDOM_KEYS}
+    out.update({f"{k}_per_seed": [float(r[k]) for r in per_seed] for k in RANDOM_KEYS})
+    for key in ("lane_majority_accuracy", "n_train", "n_test"):
+        out[key] = per_seed[0][key]
+    return out
+
+
 def _targets(labels: Mapping[str, np.ndarray], classes: np.ndarray) -> np.ndarray:
     lane = np.asarray(labels["lane"])
     one_hot = (lane[:, None] == classes[None, :]).astype(np.float64)

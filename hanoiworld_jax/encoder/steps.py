@@ -11,7 +11,9 @@ Two factories, each returning ``(init, step)`` pure functions to be jitted by th
   mask token Delta_y fills the masked cells and the spatial predictor predicts every token; the
   teacher (EMA bottleneck) projects the backbone tokens of the full frame. Loss L_encoder.
 
-Steps take uint8 frames ``[B, H, W, 3]`` and preprocess them on device, and derive per-step
+Steps take uint8 still frames ``[B, H, W, 3]`` or two-frame clips ``[B, 2, H, W, 3]``
+(:mod:`~hanoiworld_jax.encoder.clips`; either way one tubelet, one temporal token row) and
+preprocess them on device, and derive per-step
 randomness from ``fold_in(key, step)`` so a resumed run reproduces its masks.
 """
 
@@ -29,7 +31,7 @@ from hanoiworld_jax.encoder.config import BackboneTrainConfig, HeadConfig, HeadT
 from hanoiworld_jax.encoder.embed import check_pooling, preprocess_frames, token_grid
 from hanoiworld_jax.encoder.masking import PatchMask, multiblock_mask, random_patch_mask
 from hanoiworld_jax.losses.jepa import EncoderLossScales, encoder_loss, vjepa_l1_loss
-from hanoiworld_jax.nets.jepa_head import JEPAHead, ema_update, init_teacher, teacher_tokens
+from hanoiworld_jax.nets.jepa_head import ema_update, init_teacher, teacher_tokens
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 from hanoiworld_jax.vjepa2.model import Predictor, VisionTransformer
 
@@ -51,8 +53,15 @@ def _optimizer(
     )
     return optax.chain(
         optax.clip_by_global_norm(clip),
-        optax.adamw(schedule, weight_decay=weight_decay),
+        # As I-JEPA / V-JEPA: no weight decay on biases and norm scales (1-D parameters); decay
+        # would pull LayerNorm gains toward zero for no benefit.
+        optax.adamw(schedule, weight_decay=weight_decay, mask=_decay_mask),
     )
+
+
+def _decay_mask(params: Params) -> Any:
+    """True for the parameters weight decay applies to: matrices and kernels, not vectors."""
+    return jax.tree.map(lambda x: x.ndim > 1, params)
 
 
 @flax.struct.dataclass
@@ -81,7 +90,8 @@ def make_backbone_step(
 
     Returns:
         ``init(key) -> BackboneState`` (jitted) and
-        ``step(state, frames [B, H, W, 3] uint8, key) -> (state, metrics)`` with metrics
+        ``step(state, frames [B, H, W, 3] or [B, 2, H, W, 3] uint8, key) -> (state, metrics)``
+        with metrics
         ``loss/vjepa_l1`` (mean over generators), ``loss/vjepa_l1_<i>``, ``grad_norm``, ``ema``
         (the momentum used) and ``target_std`` (a collapse monitor: the mean over channels of
         the per-channel std of the target tokens across the batch).
@@ -213,9 +223,7 @@ def head_loss(
     """
     num_tokens = full_tokens.shape[1]
     tokens = scatter_tokens(visible_tokens, patch_mask.keep_ids, num_tokens)
-    prediction = JEPAHead(head.features, head.hidden).apply(
-        {"params": student}, tokens, patch_mask.mask, grid
-    )
+    prediction = head.module().apply({"params": student}, tokens, patch_mask.mask, grid)
     target = teacher_tokens(teacher, full_tokens, head.features)
     loss, metrics = encoder_loss(prediction, target, patch_mask.mask, scales)
     flat = prediction.reshape(-1, prediction.shape[-1])
@@ -236,14 +244,15 @@ def make_head_step(
 
     Returns:
         ``init(key) -> HeadState`` (jitted) and
-        ``step(state, backbone_params, frames [B, H, W, 3] uint8, key) -> (state, metrics)``.
+        ``step(state, backbone_params, frames, key) -> (state, metrics)`` with ``frames``
+        uint8 ``[B, H, W, 3]`` or clips ``[B, 2, H, W, 3]``.
         The backbone parameters are an argument (frozen, never updated or differentiated).
     """
     backbone = VisionTransformer(backbone_config)
     grid = token_grid(backbone_config, image_size)
     check_pooling(head, grid)
     num_tokens = grid[0] * grid[1]
-    jepa_head = JEPAHead(head.features, head.hidden)
+    jepa_head = head.module()
     optimizer = _optimizer(
         train.lr, train.steps, train.warmup_steps, train.weight_decay, train.grad_clip
     )

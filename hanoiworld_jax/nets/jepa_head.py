@@ -58,6 +58,10 @@ class SpatialPredictor(nn.Module):
     """Output channels (D)."""
     hidden: int = 128
     """Channels of the two 3x3 convolutions."""
+    residual: bool = False
+    """Add the input grid to the output (``grid + convs(grid)``; needs ``D == features``), so
+    each visible token keeps its own content and the convolutions add context; masked cells
+    start from the mask token."""
 
     @nn.compact
     def __call__(self, grid: Array) -> Array:
@@ -75,7 +79,8 @@ class SpatialPredictor(nn.Module):
         x = nn.gelu(x, approximate=False)
         x = nn.Conv(self.hidden, (3, 3), padding="SAME", name="conv2")(x)
         x = nn.gelu(x, approximate=False)
-        return nn.Conv(self.features, (1, 1), name="conv3")(x)
+        out = nn.Conv(self.features, (1, 1), name="conv3")(x)
+        return grid + out if self.residual else out
 
 
 class JEPAHead(nn.Module):
@@ -89,10 +94,12 @@ class JEPAHead(nn.Module):
     """D, the bottleneck width and the predictor's output channels."""
     hidden: int = 128
     """Channels of the spatial predictor's 3x3 convolutions."""
+    residual: bool = False
+    """Residual spatial predictor (see :class:`SpatialPredictor`)."""
 
     def setup(self) -> None:
         self.bottleneck = Bottleneck(self.features)
-        self.spatial_predictor = SpatialPredictor(self.features, self.hidden)
+        self.spatial_predictor = SpatialPredictor(self.features, self.hidden, self.residual)
         # Delta_y: one learnable token shared by all masked positions. Zero init as V-JEPA's
         # predictor mask tokens: the predictor first sees "nothing here" and learns from there.
         self.mask_token = self.param("mask_token", nn.initializers.zeros, (self.features,))

@@ -19,6 +19,8 @@ from hanoiworld_jax.encoder import config as config_lib
         ({"backbone_masks": ("wide",)}, "backbone_masks"),
         ({"frames": 10}, "frames"),
         ({"ema_tau": 1.0}, "ema_tau"),
+        ({"clip_frames": 3}, "clip_frames"),
+        ({"probe_random_encoders": 0}, "probe_random_encoders"),
     ],
 )
 def test_pretrain_config__rejects_bad_field_naming_it(changes, field):

@@ -53,6 +53,17 @@ def test_spatial_predictor__keeps_grid_and_sets_channels(batch):
     }
 
 
+def test_spatial_predictor__residual_adds_the_input_grid():
+    plain = jepa_head.SpatialPredictor(features=6, hidden=4)
+    residual = jepa_head.SpatialPredictor(features=6, hidden=4, residual=True)
+    grid = jax.random.normal(jax.random.key(0), (2, 4, 4, 6))
+    params = jax.jit(plain.init)(jax.random.key(1), grid)  # same parameter tree for both
+    np.testing.assert_allclose(
+        jax.jit(residual.apply)(params, grid), grid + jax.jit(plain.apply)(params, grid), atol=1e-6
+    )
+    assert HeadConfig(features=6, hidden=4, residual=True).module().residual
+
+
 def test_bottleneck__is_per_token_linear():
     module = jepa_head.Bottleneck(features=5)
     tokens = jax.random.normal(jax.random.key(0), (2, 7, WIDTH))

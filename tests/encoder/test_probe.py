@@ -62,3 +62,39 @@ def test_linear_probe__missing_labels_are_named():
     x = np.zeros((10, 2))
     with pytest.raises(ValueError, match="lane"):
         probe.linear_probe(x, {"speed": np.zeros(10)}, x, {"speed": np.zeros(10)})
+
+
+def test_pixel_features__block_means_of_every_frame_of_a_clip():
+    clips = np.zeros((1, 2, 4, 4, 3), np.uint8)
+    clips[0, 1, :2, :2] = 255  # top-left 2x2 block of the second frame is white
+    feats = probe.pixel_features(clips)
+    assert feats.shape == (1, 2 * 2 * 2 * 3)
+    grid = feats.reshape(2, 2, 2, 3)
+    np.testing.assert_allclose(grid[1, 0, 0], 1.0)
+    assert grid.sum() == 3.0  # nothing else lit
+    assert probe.pixel_features(clips[:, 0]).shape == (1, 12)  # still frames
+
+
+def test_mean_scores__averages_the_seeds_and_keeps_each():
+    runs = [
+        {
+            "speed_r2": 0.1,
+            "leader_distance_r2": 0.5,
+            "lane_accuracy": 1.0,
+            "lane_majority_accuracy": 0.3,
+            "n_train": 5,
+            "n_test": 2,
+        },
+        {
+            "speed_r2": 0.3,
+            "leader_distance_r2": 0.7,
+            "lane_accuracy": 0.5,
+            "lane_majority_accuracy": 0.3,
+            "n_train": 5,
+            "n_test": 2,
+        },
+    ]
+    out = probe.mean_scores(runs)
+    assert out["speed_r2"] == pytest.approx(0.2) and out["lane_accuracy"] == 0.75
+    assert out["leader_distance_r2_per_seed"] == [0.5, 0.7]
+    assert out["n_test"] == 2
