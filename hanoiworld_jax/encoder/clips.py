@@ -66,23 +66,29 @@ def clip_batch(
     clip_frames: int,
     index: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Encoder inputs for stored frames.
+    """Encoder inputs for stored frames: each frame with the ``clip_frames - 1`` before it.
 
     Args:
         frames: ``[N, H, W, 3]`` uint8, consecutive in time within an episode.
         episode: ``[N]`` episode ids.
-        clip_frames: 1 or 2.
+        clip_frames: C >= 1 (1 or 2 for an encoder bundle; backbone pretraining may use
+            longer clips, e.g. 4 = two tubelets). Frames before an episode's start are its
+            first frame, repeated.
         index: ``[M]`` which frames to return clips of (all when None).
 
     Returns:
-        ``[M, H, W, 3]`` (clip_frames 1) or ``[M, 2, H, W, 3]`` ``(o_{t-1}, o_t)``.
+        ``[M, H, W, 3]`` (C = 1) or ``[M, C, H, W, 3]`` oldest first, ``(..., o_{t-1}, o_t)``.
     """
-    check_clip_frames(clip_frames)
+    if isinstance(clip_frames, bool) or not isinstance(clip_frames, int) or clip_frames < 1:
+        raise ValueError(f"clip_frames must be an int >= 1, got {clip_frames!r}")
     index = np.arange(len(frames)) if index is None else np.asarray(index)
     if clip_frames == 1:
         return frames[index]
-    prev = previous_index(episode)[index]
-    return np.stack([frames[prev], frames[index]], axis=1)
+    prev = previous_index(episode)
+    steps = [index]
+    for _ in range(clip_frames - 1):
+        steps.append(prev[steps[-1]])
+    return np.stack([frames[i] for i in reversed(steps)], axis=1)
 
 
 class FrameHistory:

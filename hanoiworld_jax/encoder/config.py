@@ -15,7 +15,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hanoiworld_jax.encoder.clips import check_clip_frames
-from hanoiworld_jax.encoder.masking import LONG_RANGE, SHORT_RANGE, MultiBlockSpec
+from hanoiworld_jax.encoder.masking import (
+    FUTURE,
+    LONG_RANGE,
+    SHORT_RANGE,
+    FutureSpec,
+    MultiBlockSpec,
+)
 from hanoiworld_jax.losses.jepa import EncoderLossScales
 from hanoiworld_jax.nets.jepa_head import JEPAHead
 from hanoiworld_jax.vjepa2.configs import CONFIGS, VJEPA2Config, get_config
@@ -33,8 +39,12 @@ DEBUG_BACKBONE = VJEPA2Config(
 """A one-block ViT (64x64, patch 8) for tests: compiles and trains in about a second."""
 
 
-MASK_GENERATORS: dict[str, MultiBlockSpec] = {"short": SHORT_RANGE, "long": LONG_RANGE}
-"""Named V-JEPA 2 multi-block mask generators."""
+MASK_GENERATORS: dict[str, MultiBlockSpec | FutureSpec] = {
+    "short": SHORT_RANGE,
+    "long": LONG_RANGE,
+    "future": FUTURE,
+}
+"""Named mask generators: V-JEPA 2's two multi-block generators and the future tubelet."""
 
 
 def resolve_backbone_config(name: str) -> VJEPA2Config:
@@ -84,9 +94,11 @@ class BackboneTrainConfig:
     """Target-encoder EMA momentum at step 0; it rises linearly to `ema_end`."""
     ema_end: float = 0.999
     """Target-encoder EMA momentum at the last step."""
-    mask_specs: tuple[MultiBlockSpec, ...] = (SHORT_RANGE, LONG_RANGE)
-    """Multi-block mask generators applied to every clip (V-JEPA 2: 8x15 % and 2x70 %);
-    generator i uses the predictor's mask token i."""
+    mask_specs: tuple[MultiBlockSpec | FutureSpec, ...] = (SHORT_RANGE, LONG_RANGE)
+    """Mask generators applied to every clip (V-JEPA 2: 8x15 % and 2x70 % multi-block tubes;
+    FUTURE: the last tubelet from the others); generator i uses the predictor's mask token i."""
+    clip_frames: int = 1
+    """Frames per training clip (1: still frames; 2: one tubelet; 4: two, for FUTURE)."""
 
     def __post_init__(self) -> None:
         _positive(self, "steps", "batch_size", "lr", "grad_clip")
@@ -97,6 +109,7 @@ class BackboneTrainConfig:
                 raise ValueError(f"BackboneTrainConfig.{name} must be in [0, 1), got {value}")
         if not self.mask_specs:
             raise ValueError("BackboneTrainConfig.mask_specs needs at least one generator")
+        _positive(self, "clip_frames")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,9 +230,15 @@ class PretrainConfig:
     """Frames per step in both stages."""
     backbone_lr: float = 5e-4
     """Peak learning rate of backbone pretraining."""
-    backbone_masks: tuple[Literal["short", "long"], ...] = ("short", "long")
-    """Multi-block mask generators of backbone pretraining: "short" (8 blocks of 15 %) and/or
-    "long" (2 blocks of 70 %), as V-JEPA 2; each costs one student encoder pass per step."""
+    backbone_masks: tuple[Literal["short", "long", "future"], ...] = ("short", "long")
+    """Mask generators of backbone pretraining: "short" (8 blocks of 15 %) and/or "long" (2
+    blocks of 70 %), V-JEPA 2's multi-block tubes, and/or "future" (the clip's last tubelet from
+    the earlier ones; needs backbone_clip_frames >= 4); each costs one student encoder pass per
+    step."""
+    backbone_clip_frames: int | None = None
+    """Frames per clip in backbone pretraining (None: `clip_frames`). 4 = two tubelets
+    (o_{t-3}, o_{t-2}), (o_{t-1}, o_t), which the "future" mask generator needs; the bundle
+    still encodes `clip_frames` frames per step."""
     head_lr: float = 1e-3
     """Peak learning rate of the head stage."""
     mask_ratio: float = 0.5
@@ -265,6 +284,14 @@ class PretrainConfig:
                 f"PretrainConfig.frames={self.frames} must be at least 2 * batch_size "
                 f"({2 * self.batch_size}) so both the training and held-out sets are non-empty"
             )
+        if self.backbone_clip_frames is not None:
+            _positive(self, "backbone_clip_frames")
+        if "future" in self.backbone_masks and self.pretrain_clip_frames < 4:
+            raise ValueError(
+                "PretrainConfig.backbone_masks 'future' predicts a clip's last tubelet from the "
+                "one before it: it needs backbone_clip_frames >= 4, got "
+                f"{self.pretrain_clip_frames}"
+            )
         unknown = [m for m in self.backbone_masks if m not in MASK_GENERATORS]
         if unknown or not self.backbone_masks:
             raise ValueError(
@@ -282,6 +309,11 @@ class PretrainConfig:
             resolve_backbone_config(self.backbone)  # raises ValueError naming the choices
         # Validate the derived parts now so a bad value fails before frames are collected.
         _ = self.head, self.head_train, self.backbone_train
+
+    @property
+    def pretrain_clip_frames(self) -> int:
+        """Frames per clip of backbone pretraining (`backbone_clip_frames`, else `clip_frames`)."""
+        return self.clip_frames if self.backbone_clip_frames is None else self.backbone_clip_frames
 
     @property
     def head(self) -> HeadConfig:
@@ -316,6 +348,7 @@ class PretrainConfig:
             lr=self.backbone_lr,
             warmup_steps=min(50, self.backbone_steps // 10),
             mask_specs=tuple(MASK_GENERATORS[name] for name in self.backbone_masks),
+            clip_frames=self.pretrain_clip_frames,
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -77,6 +77,18 @@ def random_patch_mask(key: Array, batch: int, num_tokens: int, mask_ratio: float
 
 
 @dataclasses.dataclass(frozen=True)
+class FutureSpec:
+    """Predict the clip's last tubelet from the tubelets before it (all of their tokens).
+
+    Needs at least two tubelets (e.g. 4-frame clips with tubelet 2). Spatial multi-block tubes
+    hide the same patch at every time step, so whatever is in a hidden patch that its
+    neighbours do not show (another car) cannot be predicted, and the encoder gains by not
+    representing it. Across time it can be: a car and the lane markings are where the previous
+    tubelet and the motion put them, which rewards representing them and their motion.
+    """
+
+
+@dataclasses.dataclass(frozen=True)
 class MultiBlockSpec:
     """One V-JEPA multi-block mask generator."""
 
@@ -140,6 +152,10 @@ def multiblock_target_count(spec: MultiBlockSpec, grid: tuple[int, int, int]) ->
     return t * per_frame
 
 
+FUTURE = FutureSpec()
+"""The future-tubelet generator."""
+
+
 class BlockMask(NamedTuple):
     """Context and target token ids of a multi-block mask (flat ids in t, row, col order)."""
 
@@ -195,3 +211,35 @@ def multiblock_mask(
     target_ids = jnp.sort(order[:, :num_targets], axis=1).astype(jnp.int32)
     context_ids = jnp.sort(order[:, num_targets:], axis=1).astype(jnp.int32)
     return BlockMask(context_ids=context_ids, target_ids=target_ids)
+
+
+def future_mask(batch: int, grid: tuple[int, int, int]) -> BlockMask:
+    """Context = every token of the first ``t - 1`` tubelets, target = the last tubelet.
+
+    Args:
+        batch: B.
+        grid: ``(t, h, w)`` with ``t >= 2``.
+
+    Returns:
+        :class:`BlockMask` with ``Nc = (t - 1) * h * w`` and ``Nt = h * w`` (same every row).
+    """
+    t, h, w = grid
+    if t < 2:
+        raise ValueError(
+            f"the 'future' mask needs clips of at least two tubelets, got a token grid {grid}; "
+            "use longer pretraining clips (backbone_clip_frames=4 with tubelet 2)"
+        )
+    split = (t - 1) * h * w
+    ids = jnp.arange(t * h * w, dtype=jnp.int32)
+    context = jnp.broadcast_to(ids[:split], (batch, split))
+    target = jnp.broadcast_to(ids[split:], (batch, h * w))
+    return BlockMask(context_ids=context, target_ids=target)
+
+
+def sample_mask(
+    key: Array, batch: int, grid: tuple[int, int, int], spec: MultiBlockSpec | FutureSpec
+) -> BlockMask:
+    """The mask of one generator: :func:`multiblock_mask` or :func:`future_mask`."""
+    if isinstance(spec, FutureSpec):
+        return future_mask(batch, grid)
+    return multiblock_mask(key, batch, grid, spec)

@@ -154,6 +154,7 @@ def _train_stage(
     num_steps: int,
     batch_size: int,
     log: MetricsLog,
+    clip_frames: int,
 ) -> Any:
     """Generic loop: sample a batch of clips, step, log every N, checkpoint every M (orbax).
 
@@ -185,7 +186,7 @@ def _train_stage(
             # Per-step host RNG from (seed, stage, step): a resumed run draws the same batches.
             rng = np.random.default_rng((cfg.seed, stage_id, step))
             index = rng.integers(0, len(frames), size=batch_size)
-            batch = frames.clips(cfg.clip_frames, index)
+            batch = frames.clips(clip_frames, index)
             state, metrics = step_fn(state, batch)
             done = step + 1
             if done % cfg.log_every == 0 or done == num_steps:
@@ -343,6 +344,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
                 cfg.backbone_steps,
                 cfg.batch_size,
                 log,
+                cfg.pretrain_clip_frames,
             )
         # V-JEPA evaluates (and releases) its EMA target encoder, the smoother of the two.
         backbone_params = state_bb.target
@@ -363,6 +365,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         cfg.head_steps,
         cfg.batch_size,
         log,
+        cfg.clip_frames,
     )
     timings["head_s"] = time.perf_counter() - t0
 

@@ -29,7 +29,7 @@ import optax
 
 from hanoiworld_jax.encoder.config import BackboneTrainConfig, HeadConfig, HeadTrainConfig
 from hanoiworld_jax.encoder.embed import check_pooling, preprocess_frames, token_grid
-from hanoiworld_jax.encoder.masking import PatchMask, multiblock_mask, random_patch_mask
+from hanoiworld_jax.encoder.masking import PatchMask, random_patch_mask, sample_mask
 from hanoiworld_jax.losses.jepa import EncoderLossScales, encoder_loss, vjepa_l1_loss
 from hanoiworld_jax.nets.jepa_head import ema_update, init_teacher, teacher_tokens
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
@@ -98,14 +98,20 @@ def make_backbone_step(
     """
     encoder = VisionTransformer(config)
     predictor = Predictor(config)
-    grid = (1, *token_grid(config, image_size))  # one tubelet per frame
+    # Clips of C frames give C / tubelet temporal token rows (a still frame or one pair: 1).
+    grid = (max(train.clip_frames // config.tubelet_size, 1), *token_grid(config, image_size))
+    if train.clip_frames > 1 and train.clip_frames % config.tubelet_size:
+        raise ValueError(
+            f"backbone pretraining clips of {train.clip_frames} frames do not fill whole "
+            f"tubelets of {config.tubelet_size}; use 1 or a multiple of {config.tubelet_size}"
+        )
     optimizer = _optimizer(
         train.lr, train.steps, train.warmup_steps, train.weight_decay, train.grad_clip
     )
 
     def init(key: Array) -> BackboneState:
         key_enc, key_pred = jax.random.split(key)
-        video = jnp.zeros((1, 1, image_size, image_size, 3), jnp.float32)
+        video = jnp.zeros((1, train.clip_frames, image_size, image_size, 3), jnp.float32)
         enc_params = encoder.init(key_enc, video)["params"]
         ids = jnp.arange(2, dtype=jnp.int32)[None]
         tokens = jnp.zeros((1, 1, config.width), jnp.float32)
@@ -125,7 +131,7 @@ def make_backbone_step(
         metrics = {"target_std": jnp.mean(jnp.std(target_tokens, axis=0))}
         losses = []
         for index, spec in enumerate(train.mask_specs):
-            block = multiblock_mask(jax.random.fold_in(key, index), batch, grid, spec)
+            block = sample_mask(jax.random.fold_in(key, index), batch, grid, spec)
             context = encoder.apply({"params": params["encoder"]}, video, block.context_ids)
             prediction = predictor.apply(
                 {"params": params["predictor"]},

@@ -62,3 +62,13 @@ def test_check_clip_frames__two_needs_a_two_frame_tubelet():
     with pytest.raises(ValueError, match="tubelet_size 2"):
         check_clip_frames(2, tubelet_size=1)
     assert check_clip_frames(2, tubelet_size=2) == 2
+
+
+def test_clip_batch__longer_clips_reach_back_and_repeat_the_episode_start():
+    frames, episode = _numbered(6), np.array([0, 0, 0, 1, 1, 2])
+    clips = clip_batch(frames, episode, 4)
+    assert clips.shape == (6, 4, 4, 4, 3)
+    np.testing.assert_array_equal(clips[2, :, 0, 0, 0], [0, 0, 1, 2])  # oldest first
+    np.testing.assert_array_equal(clips[4, :, 0, 0, 0], [3, 3, 3, 4])
+    with pytest.raises(ValueError, match=">= 1"):
+        clip_batch(frames, episode, 0)

@@ -21,6 +21,8 @@ from hanoiworld_jax.encoder import config as config_lib
         ({"ema_tau": 1.0}, "ema_tau"),
         ({"clip_frames": 3}, "clip_frames"),
         ({"probe_random_encoders": 0}, "probe_random_encoders"),
+        ({"backbone_masks": ("short", "future")}, "backbone_clip_frames"),
+        ({"backbone_clip_frames": 0}, "backbone_clip_frames"),
     ],
 )
 def test_pretrain_config__rejects_bad_field_naming_it(changes, field):

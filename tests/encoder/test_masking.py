@@ -88,3 +88,13 @@ def test_multiblock_spec__validates_fields():
         masking.MultiBlockSpec(spatial_scale=(0.5, 1.2))
     with pytest.raises(ValueError, match="num_blocks"):
         masking.MultiBlockSpec(num_blocks=0)
+
+
+def test_future_mask__context_is_the_earlier_tubelets_and_target_the_last():
+    block = masking.future_mask(3, (2, 2, 3))
+    np.testing.assert_array_equal(block.context_ids, np.tile(np.arange(6), (3, 1)))
+    np.testing.assert_array_equal(block.target_ids, np.tile(np.arange(6, 12), (3, 1)))
+    same = masking.sample_mask(jax.random.key(0), 3, (2, 2, 3), masking.FUTURE)
+    np.testing.assert_array_equal(same.target_ids, block.target_ids)
+    with pytest.raises(ValueError, match="two tubelets"):
+        masking.future_mask(1, (1, 4, 4))

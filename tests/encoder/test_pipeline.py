@@ -159,3 +159,23 @@ def test_encoder_device_modules__import_no_host_libraries():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == ""
+
+
+def test_backbone_step__future_tubelet_objective_learns_on_fixed_clips():
+    from hanoiworld_jax.encoder.config import DEBUG_BACKBONE, BackboneTrainConfig
+    from hanoiworld_jax.encoder.masking import FUTURE
+    from hanoiworld_jax.encoder.steps import make_backbone_step
+
+    train = BackboneTrainConfig(
+        steps=15, batch_size=4, lr=1e-3, mask_specs=(FUTURE,), clip_frames=4
+    )
+    init, step = make_backbone_step(DEBUG_BACKBONE, train, 64)
+    frames = fake_road_frames(8, seed=3)
+    clips = frames.clips(4, np.arange(4, 8))  # [4, 4, 64, 64, 3]: two tubelets each
+    assert clips.shape == (4, 4, 64, 64, 3)
+    state, jit_step, key = init(jax.random.key(0)), jax.jit(step), jax.random.key(1)
+    losses = []
+    for _ in range(train.steps):
+        state, metrics = jit_step(state, clips, key)
+        losses.append(float(metrics["loss/vjepa_l1"]))
+    assert np.mean(losses[-3:]) < np.mean(losses[:3])
