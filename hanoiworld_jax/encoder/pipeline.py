@@ -30,7 +30,12 @@ from hanoiworld_jax.encoder.bundle import EncoderBundle, save_bundle
 from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import PretrainConfig, resolve_backbone_config
 from hanoiworld_jax.encoder.frames import LABEL_KEYS, FrameSet, collect_frames, load_frame_dir
-from hanoiworld_jax.encoder.probe import linear_probe, mean_scores, pixel_features
+from hanoiworld_jax.encoder.probe import (
+    constant_scores,
+    linear_probe,
+    mean_scores,
+    pixel_features,
+)
 from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 from hanoiworld_jax.vjepa2.model import VisionTransformer
@@ -247,7 +252,8 @@ def _probe(
     train: FrameSet,
     test: FrameSet,
 ) -> dict[str, Any]:
-    """probe.json: the trained encoder, the random encoders (mean and each) and pixels."""
+    """probe.json: the trained encoder, the random encoders (mean and each), pixels and the
+    constant (training mean / majority lane) floor."""
     missing = [k for k in LABEL_KEYS if k not in train.labels or k not in test.labels]
     if missing:
         return {"skipped": f"frames carry no probe labels {missing} (a frame folder without them)"}
@@ -273,6 +279,7 @@ def _probe(
         "random_seeds": per_seed,
         # No encoder at all: how much of each label a linear map of the pixels already has.
         "pixels": score(pixel_features(train_clips), pixel_features(test_clips)),
+        "constant": constant_scores(train.labels, test.labels),
         "embed_dim": trained.embed_dim,
         "clip_frames": cfg.clip_frames,
         "held_out_episodes": int(len(np.unique(test.episode))),

@@ -112,6 +112,21 @@ def mean_scores(per_seed: list[dict]) -> dict:
     return out
 
 
+def constant_scores(
+    train_labels: Mapping[str, np.ndarray], test_labels: Mapping[str, np.ndarray]
+) -> dict:
+    """The no-information floor: predict the training mean (speed, leader distance) and the
+    majority lane for every held-out frame. A probe scoring below it has learned nothing that
+    transfers to the held-out episodes."""
+    out = {}
+    for name in ("speed", "leader_distance"):
+        mean = float(np.mean(train_labels[name]))
+        out[f"{name}_r2"] = r2_score(test_labels[name], np.full(len(test_labels[name]), mean))
+    lanes, counts = np.unique(np.asarray(train_labels["lane"]), return_counts=True)
+    out["lane_accuracy"] = float(np.mean(np.asarray(test_labels["lane"]) == lanes[counts.argmax()]))
+    return out
+
+
 def _targets(labels: Mapping[str, np.ndarray], classes: np.ndarray) -> np.ndarray:
     lane = np.asarray(labels["lane"])
     one_hot = (lane[:, None] == classes[None, :]).astype(np.float64)

@@ -80,7 +80,11 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
         assert [r["step"] for r in _rows(out, stage)] == list(range(1, STEPS + 1))
     assert {"loss/align", "loss/var", "loss/cov", "loss/total"} <= set(_rows(out, "head")[0])
     probe = json.loads((out / "probe.json").read_text())
-    for name in ("trained", "random"):
+    assert len(probe["random_seeds"]) == cfg.probe_random_encoders == 3
+    assert probe["random"]["leader_distance_r2"] == pytest.approx(
+        np.mean(probe["random"]["leader_distance_r2_per_seed"])
+    )
+    for name in ("trained", "random", "pixels", "constant"):
         scores = probe[name]
         assert np.isfinite([scores["speed_r2"], scores["leader_distance_r2"]]).all()
         assert 0.0 <= scores["lane_accuracy"] <= 1.0

@@ -98,3 +98,20 @@ def test_mean_scores__averages_the_seeds_and_keeps_each():
     assert out["speed_r2"] == pytest.approx(0.2) and out["lane_accuracy"] == 0.75
     assert out["leader_distance_r2_per_seed"] == [0.5, 0.7]
     assert out["n_test"] == 2
+
+
+def test_constant_scores__training_mean_and_majority_lane_by_hand():
+    train = {
+        "speed": np.array([1.0, 3.0]),
+        "leader_distance": np.array([0.0, 4.0]),
+        "lane": np.array([1, 1, 0])[:2],
+    }
+    test = {
+        "speed": np.array([2.0, 4.0]),
+        "leader_distance": np.array([2.0, 2.0 + 1e-9]),
+        "lane": np.array([1, 0]),
+    }
+    out = probe.constant_scores(train, test)
+    # speed: predict 2 -> SSE 4, SST around 3 = 2 -> R^2 = -1.
+    assert out["speed_r2"] == pytest.approx(-1.0)
+    assert out["lane_accuracy"] == 0.5
