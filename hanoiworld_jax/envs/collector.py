@@ -278,10 +278,13 @@ class Collector:
         self.seed = int(seed)
         self.queue = queue
         self.encode = encode
-        # Host import kept local: the encoder package's clip builder is NumPy only.
-        from hanoiworld_jax.encoder.clips import FrameHistory
+        self._history = None
+        if clip_frames != 1:
+            # Imported only when needed: the encoder package loads JAX, which scripted-policy
+            # collection (floors, frame collection) does not need.
+            from hanoiworld_jax.encoder.clips import FrameHistory
 
-        self._history = FrameHistory(clip_frames)
+            self._history = FrameHistory(clip_frames)
         self.store_frames = store_frames
         self.policy_on_embed = policy_on_embed
         self.max_restarts = int(max_restarts)
@@ -480,7 +483,8 @@ class Collector:
             is_first = self._is_first.copy()
             embed = None
             if self.encode is not None:
-                embed = np.asarray(self.encode(self._history.clips(obs, is_first)))
+                clips = obs if self._history is None else self._history.clips(obs, is_first)
+                embed = np.asarray(self.encode(clips))
                 if embed.ndim < 1 or embed.shape[0] != n:
                     raise ValueError(
                         f"encode returned shape {embed.shape} for {n} frames; it must return "
