@@ -32,7 +32,7 @@ from flax import serialization
 from hanoiworld_jax.atomic import atomic_directory
 from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import HeadConfig
-from hanoiworld_jax.encoder.embed import make_embed_fn, token_grid
+from hanoiworld_jax.encoder.embed import make_embed_fn, make_token_features_fn, token_grid
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 
@@ -132,6 +132,41 @@ def jitted_embed_fn(
     return jax.jit(make_embed_fn(backbone_config, head, image_size))
 
 
+@functools.lru_cache(maxsize=16)
+def jitted_token_features_fn(
+    backbone_config: VJEPA2Config, head: HeadConfig, image_size: int
+) -> Callable[[Any, Any], jax.Array]:
+    """One jitted pooled-backbone-token function per architecture (probe diagnostic)."""
+    return jax.jit(make_token_features_fn(backbone_config, head, image_size))
+
+
+def map_in_chunks(
+    fn: Callable[[Any], Any], frames: np.ndarray, chunk: int, out_dim: int
+) -> np.ndarray:
+    """``fn`` over ``frames`` in fixed-size chunks (the last one zero-padded), so every call has
+    the same shape and ``fn`` compiles once.
+
+    Args:
+        fn: ``[chunk, ...] -> [chunk, F]``.
+        frames: ``[N, ...]``.
+        chunk: rows per call.
+        out_dim: F (the shape of an empty result).
+
+    Returns:
+        ``[N, F]`` float32 NumPy.
+    """
+    frames = np.asarray(frames)
+    parts = [np.zeros((0, out_dim), np.float32)]
+    for start in range(0, len(frames), chunk):
+        part = frames[start : start + chunk]
+        count = len(part)
+        if count < chunk:
+            pad = np.zeros((chunk - count, *part.shape[1:]), part.dtype)
+            part = np.concatenate([part, pad])
+        parts.append(np.asarray(fn(part), np.float32)[:count])
+    return np.concatenate(parts)
+
+
 class EncoderBundle:
     """A loaded encoder: frozen backbone + student head + pooling, with a jitted ``embed``.
 
@@ -195,6 +230,11 @@ class EncoderBundle:
         Raises:
             ValueError: wrong dtype or shape, naming what was expected.
         """
+        self._check_frames(frames)
+        return self._embed(self.params, frames)
+
+    def _check_frames(self, frames: Any) -> None:
+        """Raises ValueError unless ``frames`` is what :meth:`embed` takes."""
         dtype = getattr(frames, "dtype", None)
         shape = tuple(getattr(frames, "shape", ()))
         if dtype != np.uint8:
@@ -218,7 +258,6 @@ class EncoderBundle:
             raise ValueError(
                 f"frames must be {self.input_shape} with N >= 1, got shape {shape}; {hint}"
             )
-        return self._embed(self.params, frames)
 
     def embed_many(self, frames: np.ndarray, chunk: int = 64) -> np.ndarray:
         """Embeds any number of frames in fixed-size chunks (the last one zero-padded), so
@@ -231,16 +270,32 @@ class EncoderBundle:
         Returns:
             ``[N, embed_dim]`` float32 NumPy.
         """
+        return map_in_chunks(self.embed, frames, chunk, self.embed_dim)
+
+    def backbone_features_many(self, frames: np.ndarray, chunk: int = 64) -> np.ndarray:
+        """The frozen backbone's tokens pooled like the embedding, without the head (what the
+        probe compares to tell backbone pretraining from the head stage).
+
+        Args:
+            frames: ``[N, ...]`` uint8, what :meth:`embed` takes.
+            chunk: frames per call.
+
+        Returns:
+            ``[N, cells * width]`` float32 NumPy (``[N, width]`` for "mean" pooling).
+        """
         frames = np.asarray(frames)
-        out = np.zeros((len(frames), self.embed_dim), np.float32)
-        for start in range(0, len(frames), chunk):
-            part = frames[start : start + chunk]
-            count = len(part)
-            if count < chunk:
-                pad = np.zeros((chunk - count, *part.shape[1:]), part.dtype)
-                part = np.concatenate([part, pad])
-            out[start : start + count] = np.asarray(self.embed(part))[:count]
-        return out
+        if len(frames):
+            self._check_frames(frames)
+        features = jitted_token_features_fn(self.backbone_config, self.head, self.image_size)
+        cells = (
+            1 if self.head.pooling == "mean" else self.head.pool_grid[0] * self.head.pool_grid[1]
+        )
+        return map_in_chunks(
+            lambda part: features(self.params["backbone"], part),
+            frames,
+            chunk,
+            cells * self.backbone_config.width,
+        )
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -98,3 +98,27 @@ def make_embed_fn(
         return pool_embedding(out, head.pooling, head.pool_grid)
 
     return embed
+
+
+def make_token_features_fn(
+    backbone_config: VJEPA2Config, head: HeadConfig, image_size: int
+) -> Callable[[Params, Array], Array]:
+    """The backbone's own tokens, pooled as the embedding is (a probe diagnostic, no head).
+
+    Separates what backbone pretraining learned from what the head stage does: the probe scores
+    these for the trained and the random backbones as well as the full embeddings.
+
+    Returns:
+        ``features(backbone_params, frames) -> [B, cells * width] float32`` (``[B, width]`` for
+        "mean" pooling), frames as :func:`make_embed_fn` takes them.
+    """
+    grid = token_grid(backbone_config, image_size)
+    check_pooling(head, grid)
+    backbone = VisionTransformer(backbone_config)
+
+    def features(backbone_params: Params, frames: Array) -> Array:
+        tokens = backbone.apply({"params": backbone_params}, preprocess_frames(frames, image_size))
+        tokens = tokens.reshape(tokens.shape[0], *grid, -1)
+        return pool_embedding(tokens, head.pooling, head.pool_grid)
+
+    return features

@@ -252,8 +252,9 @@ def _probe(
     train: FrameSet,
     test: FrameSet,
 ) -> dict[str, Any]:
-    """probe.json: the trained encoder, the random encoders (mean and each), pixels and the
-    constant (training mean / majority lane) floor."""
+    """probe.json: the trained encoder, the random encoders (mean and each), the same for the
+    backbone tokens alone (pooled like the embedding, no head), pixels and the constant
+    (training mean / majority lane) floor."""
     missing = [k for k in LABEL_KEYS if k not in train.labels or k not in test.labels]
     if missing:
         return {"skipped": f"frames carry no probe labels {missing} (a frame folder without them)"}
@@ -272,11 +273,25 @@ def _probe(
         scores["embed_frames_per_s"] = round((len(train) + len(test)) / embed_s, 1)
         return scores
 
+    def score_backbone(encoder: EncoderBundle) -> dict[str, Any]:
+        return score(
+            encoder.backbone_features_many(train_clips),
+            encoder.backbone_features_many(test_clips),
+        )
+
     per_seed = [score_encoder(encoder) for encoder in randoms]
+    backbone_per_seed = [score_backbone(encoder) for encoder in randoms]
     return {
         "trained": score_encoder(trained),
         "random": mean_scores(per_seed),
         "random_seeds": per_seed,
+        # The backbones' own tokens, pooled as the embedding is: did backbone pretraining learn,
+        # apart from what the head stage does?
+        "backbone_tokens": {
+            "trained": score_backbone(trained),
+            "random": mean_scores(backbone_per_seed),
+            "random_seeds": backbone_per_seed,
+        },
         # No encoder at all: how much of each label a linear map of the pixels already has.
         "pixels": score(pixel_features(train_clips), pixel_features(test_clips)),
         "constant": constant_scores(train.labels, test.labels),

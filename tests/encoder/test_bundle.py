@@ -106,6 +106,25 @@ def test_embed_many__matches_single_calls_with_padding():
     chex.assert_shape(encoder.embed_many(frames[:3], chunk=4), (3, 32))  # padded up
 
 
+def test_backbone_features_many__pooled_backbone_tokens_by_hand():
+    backbone, head = _parts()
+    encoder = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    frames = _frames(3)
+    features = encoder.backbone_features_many(frames, chunk=2)  # a padded second chunk
+    width = DEBUG_BACKBONE.width
+    chex.assert_shape(features, (3, 2 * 2 * width))
+    # By hand: tokens on the 8x8 grid, each 4x4 quarter averaged, cells in raster order.
+    tokens = VisionTransformer(DEBUG_BACKBONE).apply(
+        {"params": backbone}, preprocess_frames(jnp.asarray(frames), 64)
+    )
+    grid = np.asarray(tokens).reshape(3, 8, 8, width)
+    top_right = grid[:, :4, 4:].mean(axis=(1, 2))
+    np.testing.assert_allclose(features[:, width : 2 * width], top_right, atol=1e-5)
+    assert encoder.backbone_features_many(frames[:0]).shape == (0, 2 * 2 * width)
+    with pytest.raises(ValueError, match="uint8"):
+        encoder.backbone_features_many(frames.astype(np.float32))
+
+
 def test_bundle__round_trip_gives_identical_embeddings(tmp_path):
     backbone, head = _parts()
     path = bundle_lib.save_bundle(

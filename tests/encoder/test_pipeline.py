@@ -84,8 +84,13 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     assert probe["random"]["leader_distance_r2"] == pytest.approx(
         np.mean(probe["random"]["leader_distance_r2_per_seed"])
     )
-    for name in ("trained", "random", "pixels", "constant"):
-        scores = probe[name]
+    tokens = probe["backbone_tokens"]
+    assert len(tokens["random_seeds"]) == 3
+    for scores in (
+        *(probe[n] for n in ("trained", "random", "pixels", "constant")),
+        tokens["trained"],
+        tokens["random"],
+    ):
         assert np.isfinite([scores["speed_r2"], scores["leader_distance_r2"]]).all()
         assert 0.0 <= scores["lane_accuracy"] <= 1.0
     meta = json.loads((out / "meta.json").read_text())
