@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import subprocess
 import sys
@@ -110,6 +111,21 @@ def test_pretrain_encoder__both_stage_losses_fall(run):
     head = [r["loss/total"] for r in _rows(cfg.out_dir, "head")]
     assert np.mean(backbone[-3:]) < np.mean(backbone[:3])
     assert np.mean(head[-3:]) < np.mean(head[:3])
+
+
+def test_head_vs_random_head_script__reproduces_the_runs_trained_head(run):
+    cfg, _ = run
+    path = Path(__file__).resolve().parents[2] / "experiments" / "head_vs_random_head.py"
+    spec = importlib.util.spec_from_file_location("head_vs_random_head", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    result = script.compare(cfg.out_dir, random_heads=2)
+    probe = json.loads((cfg.out_dir / "probe.json").read_text())
+    # The head stage re-run with the run's seed, batches and keys is the run's head: same probe.
+    for key in ("speed_r2", "leader_distance_r2", "lane_accuracy"):
+        assert result["trained_head"][key] == pytest.approx(probe["trained"][key], abs=1e-9)
+    assert len(result["random_heads"]["leader_distance_r2_per_seed"]) == 2
+    assert result["head"]["residual"] is False
 
 
 def test_pretrain_encoder__resume_skips_finished_stages(run):
