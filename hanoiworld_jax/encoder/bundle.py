@@ -287,9 +287,7 @@ class EncoderBundle:
         if len(frames):
             self._check_frames(frames)
         features = jitted_token_features_fn(self.backbone_config, self.head, self.image_size)
-        cells = (
-            1 if self.head.pooling == "mean" else self.head.pool_grid[0] * self.head.pool_grid[1]
-        )
+        cells = self.head.embed_dim() // self.head.features  # pooled cells (1 for "mean")
         return map_in_chunks(
             lambda part: features(self.params["backbone"], part),
             frames,

@@ -22,8 +22,8 @@ import numpy as np
 LAMBDAS = (1e-2, 1e-1, 1.0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8)
 """Ridge strengths searched (features are standardised, so these are on a fixed scale). The grid
 reaches strengths at which the probe is the training mean: on 3125 highway-fast frames with
-2048 features, speed chose 1e5 (the old grid's largest) for every encoder, so the old grid could
-not fall back to "no information" and scored below the constant floor."""
+2048 features, speed chose 1e5, the largest of a grid that ended there, for every encoder, so the
+search was cut off at its edge; with this grid it chooses 1e6."""
 
 
 def r2_score(y_true: np.ndarray, y_pred: np.ndarray) -> float:
