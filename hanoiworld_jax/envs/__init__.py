@@ -1,7 +1,9 @@
 """Driving environments, the paper's reward shaping and scripted policies. Host code.
 
 Importing this package sets ``SDL_VIDEODRIVER=offscreen`` (before pygame is imported) so that
-highway-env can draw frames headless; see :mod:`hanoiworld_jax.envs.render`.
+highway-env can draw frames headless (see :mod:`hanoiworld_jax.envs.render`), and registers the
+gymnasium ids ``hanoiworld/<task>`` (see :mod:`hanoiworld_jax.envs.tasks`), so that
+``gymnasium.make("hanoiworld_jax.envs:hanoiworld/highway-fast")`` works without an import.
 """
 
 from hanoiworld_jax.envs.render import ensure_offscreen_video
@@ -26,10 +28,15 @@ from hanoiworld_jax.envs.tasks import (  # noqa: E402
     ACTION_NAMES,
     TASKS,
     DrivingEnv,
+    EpisodeEnd,
     TaskSpec,
     get_task,
+    gymnasium_id,
     make_env,
+    register_envs,
 )
+
+register_envs()
 
 __all__ = [
     "ACTION_NAMES",
@@ -40,6 +47,7 @@ __all__ = [
     "TASKS",
     "TERM_NAMES",
     "DrivingEnv",
+    "EpisodeEnd",
     "FrameRenderer",
     "RenderSpec",
     "RewardParams",
@@ -47,7 +55,9 @@ __all__ = [
     "TaskSpec",
     "ensure_offscreen_video",
     "get_task",
+    "gymnasium_id",
     "make_env",
     "make_scripted_policy",
     "paper_reward",
+    "register_envs",
 ]

@@ -35,13 +35,28 @@ roundabout-v0 crash on 2-D continuous actions in highway-env 1.12.1 and are refu
 Rewards: ``reward="paper"`` (default; :mod:`hanoiworld_jax.envs.reward`) or ``reward="env"``
 (highway-env's own). Both are in ``info`` on every step, with the shaped terms, so one run
 gives both returns.
+
+gymnasium ids. Importing :mod:`hanoiworld_jax.envs` registers ``hanoiworld/<task>`` for every
+task (:func:`register_envs`), with the table's step limit as ``max_episode_steps``;
+``make_env(task, **kw)`` is ``gymnasium.make("hanoiworld/<task>", disable_env_checker=True,
+**kw)``. Both build the same stack, the one gymnasium's own ``make`` builds::
+
+    EpisodeEnd(TimeLimit(OrderEnforcing(DrivingEnv(highway-env))))
+
+The entry point (:func:`create_driving_env`) builds ``DrivingEnv(highway-env)``; gymnasium adds
+``OrderEnforcing`` and the one ``TimeLimit``, then the registered additional wrapper
+:class:`EpisodeEnd`. The paper reward pays its success bonus on the last step of an episode, and
+a ``TimeLimit`` outside ``DrivingEnv`` ends episodes that ``DrivingEnv`` cannot see end, so
+:class:`EpisodeEnd`, outside the ``TimeLimit``, asks ``DrivingEnv`` to finish such an episode
+(:meth:`DrivingEnv.finish_episode`): the rewards and infos are those of ``DrivingEnv`` with the
+limit inside. Every wrapper records its constructor arguments, so ``gymnasium.make(env.spec)``
+re-creates an env.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import types
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -103,6 +118,12 @@ class TaskSpec:
             raise ValueError(f"env_config must not set {bad}: make_env owns them")
         # A read-only copy, so that a TaskSpec cannot be changed through its dict.
         object.__setattr__(self, "env_config", types.MappingProxyType(dict(self.env_config)))
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # A mappingproxy cannot be pickled or deep-copied; rebuild from a plain dict instead
+        # (gymnasium deep-copies wrapper constructor arguments, a TaskSpec among them).
+        values = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return (type(self), tuple(dict(v) if isinstance(v, Mapping) else v for v in values))
 
 
 TASKS: dict[str, TaskSpec] = {
@@ -177,53 +198,119 @@ def get_task(task: str) -> TaskSpec:
     return TASKS[task]
 
 
+GYMNASIUM_NAMESPACE = "hanoiworld"
+"""Namespace of the registered gymnasium ids: ``hanoiworld/<task>``."""
+
+RENDER_MODES: tuple[str, ...] = ("rgb_array",)
+"""``render_mode`` values: ``render()`` returns the current frame, drawn like an observation."""
+
+
+def gymnasium_id(task: str) -> str:
+    """The gymnasium id of ``task``: ``"hanoiworld/<task>"``."""
+    return f"{GYMNASIUM_NAMESPACE}/{task}"
+
+
 def _register_highway_env() -> None:
     ensure_offscreen_video()
     import highway_env  # noqa: F401  (importing it registers the ids)
 
 
-def _default_env_config(env_id: str) -> dict[str, Any]:
+def _highway_env_creator(env_id: str) -> Any:
     _register_highway_env()
-    creator = gymnasium.envs.registration.load_env_creator(gymnasium.spec(env_id).entry_point)
-    return creator.default_config()
+    return gymnasium.envs.registration.load_env_creator(gymnasium.spec(env_id).entry_point)
 
 
-class DrivingEnv(gymnasium.Wrapper):
+def _default_env_config(env_id: str) -> dict[str, Any]:
+    return _highway_env_creator(env_id).default_config()
+
+
+class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """A highway-env task with RGB frames, the paper's reward and rich ``info``.
 
-    Wraps ``TimeLimit(highway-env)``; built by :func:`make_env`. ``info`` on reset and on every
-    step holds: ``crashed``, ``offroad``, ``speed`` (m/s), ``forward_speed`` (m/s along the
-    lane), ``progress`` (m along the route this step), ``lane_change``, ``reward_env``,
-    ``reward_paper``, ``reward_terms`` (dict keyed by ``reward.TERM_NAMES``), ``success`` (True on
-    the last step of an episode that ends without a crash), ``position`` (world x, y in m),
-    ``task``. On reset the per-step quantities are 0 / False.
+    Wraps a highway-env environment configured for the task; :func:`make_env` and
+    ``gymnasium.make("hanoiworld/<task>")`` build it with a ``TimeLimit`` and :class:`EpisodeEnd`
+    on top (module docstring). ``info`` on reset and on every step holds: ``crashed``,
+    ``offroad``, ``speed`` (m/s), ``forward_speed`` (m/s along the lane), ``progress`` (m along
+    the route this step), ``lane_change``, ``reward_env``, ``reward_paper``, ``reward_terms``
+    (dict keyed by ``reward.TERM_NAMES``), ``success`` (True on the last step of an episode that
+    ends without a crash), ``position`` (world x, y in m), ``task``. On reset the per-step
+    quantities are 0 / False.
+
+    The last step of an episode is one where the wrapped env terminates or truncates, or one
+    that a wrapper outside ends (a ``TimeLimit``) and reports through :meth:`finish_episode`.
 
     Args:
-        env: ``TimeLimit`` around a highway-env environment configured for the task.
-        task: the task.
+        env: a highway-env environment configured for the task (possibly wrapped, e.g. in a
+            ``TimeLimit``).
+        task: the task, or its name in :data:`TASKS`.
         reward: "paper" or "env": which reward ``step`` returns.
-        reward_params: the paper reward's parameters.
+        reward_params: the paper reward's parameters (None: the task's).
         render: draw real frames (False: all-zero frames, same dynamics, cheaper).
+        render_mode: None, or "rgb_array": ``render()`` returns the current frame
+            ``uint8 [64, 64, 3]``, real even when ``render=False``.
     """
 
     def __init__(
         self,
         env: gymnasium.Env,
-        task: TaskSpec,
+        task: TaskSpec | str,
         *,
-        reward: str,
-        reward_params: reward_lib.RewardParams,
-        render: bool,
+        reward: str = "paper",
+        reward_params: reward_lib.RewardParams | None = None,
+        render: bool = True,
+        render_mode: str | None = None,
     ) -> None:
-        super().__init__(env)
-        self.task = task
+        # Recorded first, so that ``spec`` can re-create this wrapper (gymnasium's convention).
+        gymnasium.utils.RecordConstructorArgs.__init__(
+            self,
+            task=task,
+            reward=reward,
+            reward_params=reward_params,
+            render=render,
+            render_mode=render_mode,
+        )
+        gymnasium.Wrapper.__init__(self, env)
+        task_spec = get_task(task) if isinstance(task, str) else task
+        if reward not in REWARD_MODES:
+            raise ValueError(f"unknown reward mode {reward!r}; valid modes: {_valid(REWARD_MODES)}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; valid: None, {_valid(RENDER_MODES)}"
+            )
+        self.task = task_spec
         self.reward_mode = reward
-        self.reward_params = reward_params
+        self.reward_params = reward_params if reward_params is not None else task_spec.reward_params
         self.render_frames = render
-        self._renderer = FrameRenderer(env.unwrapped, task.render)
+        self._render_mode = render_mode
+        self.metadata = {
+            "render_modes": list(RENDER_MODES),
+            "render_fps": task_spec.policy_frequency,
+        }
+        self._renderer = FrameRenderer(env.unwrapped, task_spec.render)
         self._scene: reward_lib.Scene | None = None
-        self.observation_space = gymnasium.spaces.Box(0, 255, task.render.shape, dtype=np.uint8)
+        # The paper reward's arguments on the last step, and whether that step ended the episode:
+        # what finish_episode needs to pay the success bonus when a wrapper outside ends it.
+        self._last_reward_args: dict[str, Any] | None = None
+        self._episode_over = False
+        # Set by create_driving_env: the env spec's entry point builds this wrapper, so it is
+        # not one of the spec's additional wrappers.
+        self._built_by_entry_point = False
+        self.observation_space = gymnasium.spaces.Box(
+            0, 255, task_spec.render.shape, dtype=np.uint8
+        )
         self.action_space = env.action_space
+
+    @property
+    def render_mode(self) -> str | None:
+        """None or "rgb_array" (the wrapped highway-env environment never renders itself)."""
+        return self._render_mode
+
+    @property
+    def spec(self) -> gymnasium.envs.registration.EnvSpec | None:
+        """The env spec; lists this wrapper unless the spec's entry point builds it."""
+        if self._built_by_entry_point:
+            return self.env.spec
+        return super().spec
 
     def _frame(self) -> np.ndarray:
         return self._renderer.render() if self.render_frames else self._renderer.blank()
@@ -246,6 +333,8 @@ class DrivingEnv(gymnasium.Wrapper):
         """Resets the task; the same seed gives the same scenario (and frame)."""
         _, _ = self.env.reset(seed=seed, options=options)
         self._scene = reward_lib.scene_from_env(self.env.unwrapped)
+        self._last_reward_args = None
+        self._episode_over = False
         info = self._ego_info()
         info.update(
             progress=0.0,
@@ -281,16 +370,17 @@ class DrivingEnv(gymnasium.Wrapper):
         )
         smart = lane_changed and reward_lib.is_smart_lane_change(scene_before, self.reward_params)
         last_step = bool(terminated or truncated)
-        reward_paper, terms = reward_lib.paper_reward(
-            scene,
-            progress=progress,
-            lane_changed=lane_changed,
-            smart_lane_change=smart,
-            crashed=crashed,
-            last_step=last_step,
-            env_reward=float(reward_env),
-            params=self.reward_params,
-        )
+        reward_args = {
+            "progress": progress,
+            "lane_changed": lane_changed,
+            "smart_lane_change": smart,
+            "crashed": crashed,
+            "env_reward": float(reward_env),
+            "params": self.reward_params,
+        }
+        self._last_reward_args = {"scene": scene, **reward_args}
+        self._episode_over = last_step
+        reward_paper, terms = reward_lib.paper_reward(scene, last_step=last_step, **reward_args)
         info = {
             "crashed": crashed,
             "offroad": not bool(ego.on_road),
@@ -308,58 +398,110 @@ class DrivingEnv(gymnasium.Wrapper):
         reward = reward_paper if self.reward_mode == "paper" else float(reward_env)
         return self._frame(), reward, bool(terminated), bool(truncated), info
 
+    def finish_episode(self, reward: float, info: dict[str, Any]) -> tuple[float, dict[str, Any]]:
+        """Makes the last step's reward and info those of a last step.
+
+        For a wrapper outside this one that has just ended the episode (a ``TimeLimit``; see
+        :class:`EpisodeEnd`). The paper reward gets its success bonus unless the ego crashed and
+        ``info["success"]`` is set, exactly as if the wrapped env had ended the episode. A no-op
+        when the wrapped env did end it.
+
+        Args:
+            reward: the reward of the last step, as returned by ``step``.
+            info: the info of the last step (not modified).
+
+        Returns:
+            ``(reward, info)`` of the last step.
+        """
+        if self._episode_over or self._last_reward_args is None:
+            return reward, info
+        self._episode_over = True
+        reward_paper, terms = reward_lib.paper_reward(**self._last_reward_args, last_step=True)
+        info = {
+            **info,
+            "reward_paper": reward_paper,
+            "reward_terms": terms,
+            "success": not self._last_reward_args["crashed"],
+        }
+        return (reward_paper if self.reward_mode == "paper" else reward), info
+
+    def render(self) -> np.ndarray | None:
+        """The current frame ``uint8 [64, 64, 3]`` if ``render_mode="rgb_array"``, else None.
+
+        Never calls highway-env's own ``render``, which would switch on its (slow) drawing of
+        every simulation sub-step.
+        """
+        if self._render_mode is None:
+            gymnasium.logger.warn(
+                "render() without a render_mode returns None; make the env with "
+                "render_mode='rgb_array' to get frames."
+            )
+            return None
+        return self._renderer.render()
+
     def close(self) -> None:
         self._renderer.close()
         super().close()
 
 
-def make_env(
+class EpisodeEnd(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
+    """Finishes the episodes that a ``TimeLimit`` between it and a :class:`DrivingEnv` ends.
+
+    On a step that terminates or truncates, hands the reward and info to the
+    :class:`DrivingEnv` below (:meth:`DrivingEnv.finish_episode`), which pays the paper reward's
+    success bonus and sets ``info["success"]`` if its own env did not end the episode. The
+    registered ids list it as an additional wrapper, so gymnasium applies it after the
+    ``TimeLimit`` it adds.
+
+    Args:
+        env: a wrapped :class:`DrivingEnv` (e.g. ``TimeLimit(DrivingEnv(...))``).
+    """
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        gymnasium.utils.RecordConstructorArgs.__init__(self)
+        gymnasium.Wrapper.__init__(self, env)
+        if not env.has_wrapper_attr("finish_episode"):
+            raise ValueError(f"EpisodeEnd needs a DrivingEnv below it, got {env}")
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            reward, info = self.env.get_wrapper_attr("finish_episode")(reward, info)
+        return obs, reward, terminated, truncated, info
+
+
+def create_driving_env(
     task: str,
     *,
     reward: str = "paper",
     action: str = "discrete",
     render: bool = True,
     reward_params: reward_lib.RewardParams | None = None,
-    max_episode_steps: int | None = None,
+    render_mode: str | None = None,
     **env_overrides: Any,
-) -> gymnasium.Env:
-    """Builds one of :data:`TASKS` as a gymnasium environment.
+) -> DrivingEnv:
+    """The registered ids' entry point: ``DrivingEnv(highway-env)``, no time limit.
 
-    Args:
-        task: a key of :data:`TASKS`.
-        reward: "paper" (the shaped reward) or "env" (highway-env's own) is what ``step``
-            returns; both are in ``info``.
-        action: "discrete" (Discrete(5) meta-actions) or "continuous" (Box(-1, 1, (2,))
-            [acceleration, steering]; highway tasks only).
-        render: True draws frames; False returns all-zero frames (same dynamics, cheaper).
-        reward_params: overrides the task's Table 1 column.
-        max_episode_steps: overrides the task's TimeLimit (policy steps).
-        **env_overrides: highway-env config keys of the task's env id, e.g. ``vehicles_count=10``.
-
-    Returns:
-        A :class:`DrivingEnv`: observations uint8 [64, 64, 3] (H, W, C).
+    ``gymnasium.make`` adds the ``TimeLimit`` and :class:`EpisodeEnd`; use it or
+    :func:`make_env` rather than this. Arguments as :func:`make_env`'s.
 
     Raises:
-        ValueError: unknown task, reward mode, action mode or config key; continuous actions on
-            a task without them; a bad max_episode_steps.
+        ValueError: unknown task, reward mode, action mode, render mode or config key;
+            continuous actions on a task without them.
     """
-    spec = get_task(task)
+    task_spec = get_task(task)
     if reward not in REWARD_MODES:
         raise ValueError(f"unknown reward mode {reward!r}; valid modes: {_valid(REWARD_MODES)}")
     if action not in ACTION_MODES:
         raise ValueError(f"unknown action mode {action!r}; valid modes: {_valid(ACTION_MODES)}")
-    if action == "continuous" and not spec.continuous_ok:
+    if action == "continuous" and not task_spec.continuous_ok:
         ok = [name for name, t in TASKS.items() if t.continuous_ok]
         raise ValueError(
-            f"task {task!r} does not support continuous actions ({spec.env_id} crashes on 2-D "
+            f"task {task!r} does not support continuous actions ({task_spec.env_id} crashes on 2-D "
             f"continuous actions in highway-env 1.12.1); use action='discrete', or one of "
             f"{_valid(ok)}"
         )
-    if max_episode_steps is None:
-        max_episode_steps = spec.max_episode_steps
-    if not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-        raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
-    defaults = _default_env_config(spec.env_id)
+    defaults = _default_env_config(task_spec.env_id)
     reserved = sorted(k for k in env_overrides if k in _RESERVED_KEYS)
     if reserved:
         raise ValueError(
@@ -370,11 +512,11 @@ def make_env(
     if unknown:
         valid = sorted(k for k in defaults if k not in _RESERVED_KEYS)
         raise ValueError(
-            f"unknown {spec.env_id} config keys {unknown}; valid keys: {_valid(valid)}"
+            f"unknown {task_spec.env_id} config keys {unknown}; valid keys: {_valid(valid)}"
         )
 
-    config: dict[str, Any] = dict(spec.env_config)
-    config["policy_frequency"] = spec.policy_frequency
+    config: dict[str, Any] = dict(task_spec.env_config)
+    config["policy_frequency"] = task_spec.policy_frequency
     config["observation"] = dict(_CHEAP_OBSERVATION)
     if action == "continuous":
         # Replaces the whole action dict, which is fine on the highway tasks (their default is a
@@ -382,17 +524,114 @@ def make_env(
         config["action"] = {"type": "ContinuousAction"}
     config.update(env_overrides)
 
-    _register_highway_env()
-    with warnings.catch_warnings():
-        # gymnasium warns that -v0 is "out of date" now that highway-env ships -v1 ids; the -v0
-        # semantics are deliberate (module docstring).
-        warnings.filterwarnings("ignore", message=".*out of date.*")
-        base = gymnasium.make(spec.env_id, config=config, disable_env_checker=True)
-    env = gymnasium.wrappers.TimeLimit(base, max_episode_steps=max_episode_steps)
-    return DrivingEnv(
-        env,
-        spec,
+    # What gymnasium.make(task_spec.env_id, config=config) would build, without its wrappers and
+    # without the warning that -v0 is "out of date" now that highway-env ships -v1 ids (the -v0
+    # semantics are deliberate: module docstring). The env's spec is set by gymnasium.make of
+    # the hanoiworld id.
+    kwargs = {**gymnasium.spec(task_spec.env_id).kwargs, "config": config}
+    base = _highway_env_creator(task_spec.env_id)(**kwargs)
+    env = DrivingEnv(
+        base,
+        task,
         reward=reward,
-        reward_params=reward_params if reward_params is not None else spec.reward_params,
+        reward_params=reward_params,
         render=render,
+        render_mode=render_mode,
+    )
+    env._built_by_entry_point = True
+    return env
+
+
+# gymnasium.make reads an entry point's render modes from its ``metadata`` and wraps the env for
+# "rgb_array_list" (RenderCollection) and "human" (HumanRendering: a pygame window, which shows
+# nothing under the offscreen SDL driver this package sets unless the user chose a real one).
+create_driving_env.metadata = {"render_modes": list(RENDER_MODES)}  # type: ignore[attr-defined]
+
+_ENTRY_POINT = f"{__name__}:{create_driving_env.__name__}"
+
+
+def _env_spec(task: TaskSpec) -> gymnasium.envs.registration.EnvSpec:
+    return gymnasium.envs.registration.EnvSpec(
+        id=gymnasium_id(task.name),
+        entry_point=_ENTRY_POINT,
+        max_episode_steps=task.max_episode_steps,
+        kwargs={"task": task.name},
+        additional_wrappers=(EpisodeEnd.wrapper_spec(),),
+    )
+
+
+def register_envs() -> None:
+    """Registers ``hanoiworld/<task>`` with gymnasium for every task in :data:`TASKS`.
+
+    Runs when :mod:`hanoiworld_jax.envs` is imported; idempotent (an id already registered
+    with the same spec is left alone). The ids' kwargs are :func:`make_env`'s (``reward``,
+    ``action``, ``render``, ``reward_params``, ``render_mode`` and highway-env config keys);
+    ``gymnasium.make``'s ``max_episode_steps`` replaces the task's step limit.
+    """
+    registry = gymnasium.envs.registration.registry
+    for task in TASKS.values():
+        spec = _env_spec(task)
+        if registry.get(spec.id) == spec:
+            continue
+        gymnasium.register(
+            id=spec.id,
+            entry_point=spec.entry_point,
+            max_episode_steps=spec.max_episode_steps,
+            kwargs=dict(spec.kwargs),
+            additional_wrappers=spec.additional_wrappers,
+        )
+
+
+def make_env(
+    task: str,
+    *,
+    reward: str = "paper",
+    action: str = "discrete",
+    render: bool = True,
+    reward_params: reward_lib.RewardParams | None = None,
+    max_episode_steps: int | None = None,
+    render_mode: str | None = None,
+    **env_overrides: Any,
+) -> gymnasium.Env:
+    """Builds one of :data:`TASKS` as a gymnasium environment.
+
+    The same env as ``gymnasium.make("hanoiworld/<task>", disable_env_checker=True, ...)``
+    (module docstring); its ``spec`` re-creates it with ``gymnasium.make(env.spec)``.
+
+    Args:
+        task: a key of :data:`TASKS`.
+        reward: "paper" (the shaped reward) or "env" (highway-env's own) is what ``step``
+            returns; both are in ``info``.
+        action: "discrete" (Discrete(5) meta-actions) or "continuous" (Box(-1, 1, (2,))
+            [acceleration, steering]; highway tasks only).
+        render: True draws frames; False returns all-zero frames (same dynamics, cheaper).
+        reward_params: overrides the task's Table 1 column.
+        max_episode_steps: overrides the task's TimeLimit (policy steps).
+        render_mode: None or "rgb_array" (``render()`` returns the current frame).
+        **env_overrides: highway-env config keys of the task's env id, e.g. ``vehicles_count=10``.
+
+    Returns:
+        ``EpisodeEnd(TimeLimit(OrderEnforcing(DrivingEnv)))``: observations uint8
+        [64, 64, 3] (H, W, C).
+
+    Raises:
+        ValueError: unknown task, reward mode, action mode or config key; continuous actions on
+            a task without them; a bad max_episode_steps.
+    """
+    get_task(task)
+    if max_episode_steps is not None and (
+        not isinstance(max_episode_steps, int) or max_episode_steps < 1
+    ):
+        raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+    register_envs()  # a no-op unless TASKS gained a task since the import
+    return gymnasium.make(
+        gymnasium_id(task),
+        max_episode_steps=max_episode_steps,
+        disable_env_checker=True,
+        reward=reward,
+        action=action,
+        render=render,
+        reward_params=reward_params,
+        render_mode=render_mode,
+        **env_overrides,
     )
