@@ -29,6 +29,7 @@ cost analysis, scan bodies counted once): the quick world model with depth 8 is 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 
 from hanoiworld_jax.agents.config import ActionSpec, AgentConfig
 from hanoiworld_jax.agents.world_model_agent import WorldModelAgent
+from hanoiworld_jax.losses.extend import LossTerm
 from hanoiworld_jax.nets.conv import ConvDecoder, ConvEncoder, encoder_embed_dim
 
 Array = jax.Array
@@ -171,7 +173,12 @@ class PixelObsModel:
 
 
 def make_agent(
-    cfg: AgentConfig, action_spec: ActionSpec, *, depth: int = PixelConfig().depth
+    cfg: AgentConfig,
+    action_spec: ActionSpec,
+    *,
+    depth: int = PixelConfig().depth,
+    world_model_losses: Mapping[str, LossTerm] | None = None,
+    actor_critic_losses: Mapping[str, LossTerm] | None = None,
 ) -> WorldModelAgent:
     """The DreamerV3 pixel agent.
 
@@ -180,10 +187,20 @@ def make_agent(
             sizes as HanoiWorld's agent of that preset.
         action_spec: the task's action space (highway-env meta-actions: discrete, 5).
         depth: the CNN's base depth, e.g. ``pixel_config("quick").depth``.
+        world_model_losses: user world-model terms ``{name: LossTerm(fn, scale)}``, ``fn`` a
+            pure ``WorldModelLossInputs -> [B, T]`` (:mod:`hanoiworld_jax.losses.extend`).
+        actor_critic_losses: user actor-critic terms, ``fn`` a pure
+            ``ActorCriticLossInputs -> [N, H]``.
 
     Returns:
         A :class:`WorldModelAgent` whose batches carry ``frame`` [B, T, 64, 64, 3] uint8 and
         whose act function takes frames [N, 64, 64, 3].
     """
     obs_model = PixelObsModel(pixel=PixelConfig(depth=depth))
-    return WorldModelAgent(cfg=cfg, action_spec=action_spec, obs_model=obs_model)
+    return WorldModelAgent(
+        cfg=cfg,
+        action_spec=action_spec,
+        obs_model=obs_model,
+        world_model_losses=world_model_losses or (),
+        actor_critic_losses=actor_critic_losses or (),
+    )

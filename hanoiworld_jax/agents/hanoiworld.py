@@ -9,6 +9,7 @@ symlog squared error is the -log p(x|h,z) term of eq:L_pred.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 
 from hanoiworld_jax.agents.config import ActionSpec, AgentConfig
 from hanoiworld_jax.agents.world_model_agent import WorldModelAgent
+from hanoiworld_jax.losses.extend import LossTerm
 from hanoiworld_jax.losses.world_model import symlog_mse
 from hanoiworld_jax.nets.heads import EmbeddingDecoder
 
@@ -70,18 +72,39 @@ class EmbeddingObsModel:
         return symlog_mse(decoded, obs.astype(jnp.float32))
 
 
-def make_agent(cfg: AgentConfig, embed_dim: int, action_spec: ActionSpec) -> WorldModelAgent:
+def make_agent(
+    cfg: AgentConfig,
+    embed_dim: int,
+    action_spec: ActionSpec,
+    *,
+    world_model_losses: Mapping[str, LossTerm] | None = None,
+    actor_critic_losses: Mapping[str, LossTerm] | None = None,
+) -> WorldModelAgent:
     """The HanoiWorld agent for embeddings of width ``embed_dim``.
 
     Args:
         cfg: agent config (e.g. ``agent_config("quick")``).
         embed_dim: E of the frozen encoder bundle's output.
         action_spec: the task's action space (highway-env meta-actions: discrete, 5).
+        world_model_losses: user world-model terms ``{name: LossTerm(fn, scale)}``, ``fn`` a
+            pure ``WorldModelLossInputs -> [B, T]`` (:mod:`hanoiworld_jax.losses.extend`).
+        actor_critic_losses: user actor-critic terms, ``fn`` a pure
+            ``ActorCriticLossInputs -> [N, H]``.
 
     Returns:
         A :class:`WorldModelAgent` whose batches carry ``embed`` [B, T, E] float32.
+
+    Raises:
+        ValueError: a user term is malformed or its name clashes (see
+            :class:`WorldModelAgent`).
     """
     obs_model = EmbeddingObsModel(
         embed_dim=embed_dim, units=cfg.world_model.units, layers=cfg.world_model.layers
     )
-    return WorldModelAgent(cfg=cfg, action_spec=action_spec, obs_model=obs_model)
+    return WorldModelAgent(
+        cfg=cfg,
+        action_spec=action_spec,
+        obs_model=obs_model,
+        world_model_losses=world_model_losses or (),
+        actor_critic_losses=actor_critic_losses or (),
+    )

@@ -14,6 +14,11 @@ Public functions:
 - :func:`make_act_fn` -> jitted ``(params, carry, obs, is_first, key, explore) ->
   (carry, action)`` for the collector; :func:`initial_carry` makes its first carry.
 
+User loss terms (:class:`~hanoiworld_jax.losses.extend.LossTerm`) extend or replace the
+world-model and actor-critic registries: they are fields of :class:`WorldModelAgent`
+(``world_model_losses``, ``actor_critic_losses``; ``make_agent`` passes them through), checked
+when the agent is built, and the train step adds them to its totals and logs ``loss/<name>``.
+
 Where the time goes and why it is shaped like this: imagination from all B*T starts dominates
 the FLOPs. Its scan runs without gradients (REINFORCE needs none through the dynamics, and the
 world model is frozen for it), and the actor, critic, slow critic, reward and continue heads
@@ -25,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 import flax.struct
@@ -35,6 +40,7 @@ import optax
 
 from hanoiworld_jax.agents.config import ActionSpec, AgentConfig
 from hanoiworld_jax.losses import actor_critic as ac_losses
+from hanoiworld_jax.losses import extend
 from hanoiworld_jax.losses import world_model as wm_losses
 from hanoiworld_jax.nets import dists, heads
 from hanoiworld_jax.nets.rssm import RSSM
@@ -111,11 +117,57 @@ class WorldModelAgent:
         cfg: sizes and hyperparameters.
         action_spec: discrete (int32 actions) or continuous ([-1, 1]^A float32 actions).
         obs_model: how observations enter and leave the world model.
+        world_model_losses: user world-model terms ``{name: LossTerm(fn, scale)}``, each
+            ``fn`` a pure ``WorldModelLossInputs -> [B, T]``; added to L_model (a built-in's
+            name with ``replace=True`` replaces it) and logged as ``loss/<name>``. Given as a
+            mapping, stored as ``((name, term), ...)`` (hashable: the agent is a static jit
+            argument).
+        actor_critic_losses: the same for the actor-critic: ``ActorCriticLossInputs ->
+            [N, H]``.
+
+    Raises:
+        ValueError: a term that is not a ``LossTerm`` (has no scale), a built-in's name
+            without ``replace=True``, ``replace=True`` without such a built-in, or a name that
+            another loss of the train step already logs (the two registries share the metric
+            namespace ``loss/``, and ``loss/kl``, ``loss/model`` are the world model's).
     """
 
     cfg: AgentConfig
     action_spec: ActionSpec
     obs_model: ObsModel
+    world_model_losses: extend.LossTerms = ()
+    actor_critic_losses: extend.LossTerms = ()
+
+    def __post_init__(self) -> None:
+        wm_builtin = extend.scale_names(wm_losses.WorldModelLossScales)
+        ac_builtin = extend.scale_names(ac_losses.ActorCriticLossScales)
+        wm_metrics = {
+            "kl": "the world model's metric loss/kl",
+            "model": "the world model's metric loss/model (L_model)",
+        }
+        wm_terms = extend.resolve_loss_terms(
+            self.world_model_losses,
+            registry="world-model",
+            argument="world_model_losses",
+            builtin=wm_builtin,
+            reserved={
+                **wm_metrics,
+                **{name: f"the built-in actor-critic loss loss/{name}" for name in ac_builtin},
+            },
+        )
+        wm_names = {name for name, _ in wm_terms} | set(wm_builtin)
+        ac_terms = extend.resolve_loss_terms(
+            self.actor_critic_losses,
+            registry="actor-critic",
+            argument="actor_critic_losses",
+            builtin=ac_builtin,
+            reserved={
+                **wm_metrics,
+                **{name: f"the world-model loss loss/{name}" for name in wm_names},
+            },
+        )
+        object.__setattr__(self, "world_model_losses", wm_terms)
+        object.__setattr__(self, "actor_critic_losses", ac_terms)
 
     @property
     def rssm(self) -> RSSM:
@@ -267,7 +319,36 @@ def _world_model_loss(
     losses = wm_losses.make_world_model_losses(
         bins=agent.bins, free_bits=cfg.free_bits, decoder_loss=agent.obs_model.decoder_loss
     )
-    total, metrics = wm_losses.world_model_loss(losses, cfg.scales, outputs, targets)
+    scales = cfg.scales
+    if agent.world_model_losses:
+        inputs = wm_losses.WorldModelLossInputs(
+            batch=batch,
+            obs=obs,
+            embed=embed,
+            deter=post_states["deter"],
+            stoch=post_states["stoch"],
+            feat=feat,
+            post_log_probs=post,
+            prior_log_probs=prior,
+            decoded=outputs["decoded"],
+            reward_logits=outputs["reward_logits"],
+            cont_logit=outputs["cont_logit"],
+            reward=targets["reward"],
+            cont=targets["cont"],
+            is_first=batch["is_first"],
+            bins=agent.bins,
+        )
+        shape = batch["is_first"].shape
+
+        def adapt(name: str, term: extend.LossTerm) -> wm_losses.LossFn:
+            def fn(outputs: Mapping[str, Array], targets: Mapping[str, Array]) -> Array:
+                del outputs, targets  # The term reads them (and more) from `inputs`.
+                return extend.check_term_output("world-model", name, term.fn(inputs), [shape])
+
+            return fn
+
+        losses, scales = extend.extend_registry(losses, scales, agent.world_model_losses, adapt)
+    total, metrics = wm_losses.world_model_loss(losses, scales, outputs, targets)
     metrics["world_model/post_entropy"] = jnp.mean(
         jnp.sum(dists.categorical_entropy(post), axis=-1)
     )
@@ -349,7 +430,41 @@ def _actor_critic_update(
             "critic_logits": critic_logits[:-1],
             "return_scale": return_scale,
         }
-        total, metrics = ac_losses.actor_critic_loss(losses, ac.scales, inputs)
+        scales = ac.scales
+        registry = losses
+        if agent.actor_critic_losses:
+            # Batch-major [N, H, ...] for user terms (the update runs time-major [H, N, ...]).
+            swap = functools.partial(jnp.swapaxes, axis1=0, axis2=1)
+            user_inputs = ac_losses.ActorCriticLossInputs(
+                feat=swap(feat),
+                action=swap(samples),
+                actor_out=swap(raw),
+                log_prob=swap(inputs["log_prob"]),
+                entropy=swap(entropy),
+                critic_logits=swap(inputs["critic_logits"]),
+                value=swap(inputs["value"]),
+                slow_value=swap(slow_value),
+                returns=swap(returns),
+                reward=swap(reward),
+                cont=swap(cont),
+                weight=swap(weight),
+                return_scale=return_scale,
+                bins=bins,
+            )
+            shape = (weight.shape[1], weight.shape[0])
+
+            def adapt(name: str, term: extend.LossTerm) -> ac_losses.LossFn:
+                def fn(inputs: Mapping[str, Array]) -> Array:
+                    del inputs  # The term reads them (batch-major) from `user_inputs`.
+                    value = term.fn(user_inputs)
+                    return extend.check_term_output("actor-critic", name, value, [shape])
+
+                return fn
+
+            registry, scales = extend.extend_registry(
+                losses, scales, agent.actor_critic_losses, adapt
+            )
+        total, metrics = ac_losses.actor_critic_loss(registry, scales, inputs)
         metrics.update(
             {
                 "actor/entropy": jnp.mean(entropy),

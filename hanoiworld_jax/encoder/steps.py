@@ -11,6 +11,10 @@ Two factories, each returning ``(init, step)`` pure functions to be jitted by th
   mask token Delta_y fills the masked cells and the spatial predictor predicts every token; the
   teacher (EMA bottleneck) projects the backbone tokens of the full frame. Loss L_encoder.
 
+The head step's L_encoder terms can be extended or replaced by user terms
+(``make_head_step(..., losses={name: LossTerm(fn, scale)})``, each ``fn`` a pure function of an
+:class:`~hanoiworld_jax.losses.jepa.EncoderLossInputs`; :mod:`hanoiworld_jax.losses.extend`).
+
 Steps take uint8 still frames ``[B, H, W, 3]`` or two-frame clips ``[B, 2, H, W, 3]``
 (:mod:`~hanoiworld_jax.encoder.clips`; either way one tubelet, one temporal token row) and
 preprocess them on device, and derive per-step
@@ -19,7 +23,7 @@ randomness from ``fold_in(key, step)`` so a resumed run reproduces its masks.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import flax.struct
@@ -30,7 +34,14 @@ import optax
 from hanoiworld_jax.encoder.config import BackboneTrainConfig, HeadConfig, HeadTrainConfig
 from hanoiworld_jax.encoder.embed import check_pooling, preprocess_frames, token_grid
 from hanoiworld_jax.encoder.masking import PatchMask, random_patch_mask, sample_mask
-from hanoiworld_jax.losses.jepa import EncoderLossScales, encoder_loss, vjepa_l1_loss
+from hanoiworld_jax.losses import extend
+from hanoiworld_jax.losses.jepa import (
+    ENCODER_LOSSES,
+    EncoderLossInputs,
+    EncoderLossScales,
+    encoder_loss,
+    vjepa_l1_loss,
+)
 from hanoiworld_jax.nets.jepa_head import ema_update, init_teacher, teacher_tokens
 from hanoiworld_jax.vjepa2.configs import VJEPA2Config
 from hanoiworld_jax.vjepa2.model import Predictor, VisionTransformer
@@ -210,6 +221,7 @@ def head_loss(
     grid: tuple[int, int],
     head: HeadConfig,
     scales: EncoderLossScales = EncoderLossScales(),
+    losses: Mapping[str, extend.LossTerm] | extend.LossTerms | None = None,
 ) -> tuple[Array, Metrics]:
     """L_encoder of the head stage from backbone tokens (pure; differentiate w.r.t. `student`).
 
@@ -222,23 +234,73 @@ def head_loss(
         grid: ``(h, w)`` with ``h * w = N``.
         head: head architecture.
         scales: L_encoder weights.
+        losses: user terms ``{name: LossTerm}`` added to (or, with ``replace=True``,
+            replacing) ``align``, ``var`` and ``cov``; see :func:`head_loss_terms`.
 
     Returns:
         ``(loss, metrics)``; metrics as :func:`~hanoiworld_jax.losses.jepa.encoder_loss` plus
-        ``embed_std`` (mean per-channel std of the student's predictions).
+        ``embed_std`` (mean per-channel std of the student's predictions) and ``loss/<name>``
+        of every user term.
     """
     num_tokens = full_tokens.shape[1]
     tokens = scatter_tokens(visible_tokens, patch_mask.keep_ids, num_tokens)
     prediction = head.module().apply({"params": student}, tokens, patch_mask.mask, grid)
     target = teacher_tokens(teacher, full_tokens, head.features)
-    loss, metrics = encoder_loss(prediction, target, patch_mask.mask, scales)
+    terms = head_loss_terms(losses)
+    if terms:
+        inputs = EncoderLossInputs(
+            prediction=prediction,
+            target=target,
+            mask=patch_mask.mask,
+            tokens=tokens,
+            full_tokens=full_tokens,
+            grid=tuple(grid),
+        )
+        batch = prediction.shape[0]
+
+        def adapt(name: str, term: extend.LossTerm) -> Callable[[Array, Array, Array], Array]:
+            def fn(prediction: Array, target: Array, mask: Array) -> Array:
+                del prediction, target, mask  # The term reads them from `inputs`.
+                value = extend.check_term_output(
+                    "encoder-head", name, term.fn(inputs), [(), (batch,)]
+                )
+                return jnp.mean(value)
+
+            return fn
+
+        registry, weights = extend.extend_registry(ENCODER_LOSSES, scales, terms, adapt)
+        loss, metrics = encoder_loss(prediction, target, patch_mask.mask, weights, registry)
+    else:
+        loss, metrics = encoder_loss(prediction, target, patch_mask.mask, scales)
     flat = prediction.reshape(-1, prediction.shape[-1])
     metrics["embed_std"] = jnp.mean(jnp.std(flat, axis=0))
     return loss, metrics
 
 
+def head_loss_terms(
+    losses: Mapping[str, extend.LossTerm] | extend.LossTerms | None,
+) -> extend.LossTerms:
+    """Checks user encoder-head terms (build time): see :mod:`hanoiworld_jax.losses.extend`.
+
+    Names must differ from the built-ins ``align``, ``var``, ``cov`` (unless the term has
+    ``replace=True``) and from ``total`` (the metric ``loss/total``).
+    """
+    return extend.resolve_loss_terms(
+        losses,
+        registry="encoder-head",
+        argument="losses",
+        builtin=extend.scale_names(EncoderLossScales),
+        reserved={"total": "the metric loss/total (the weighted L_encoder)"},
+    )
+
+
 def make_head_step(
-    backbone_config: VJEPA2Config, head: HeadConfig, train: HeadTrainConfig, image_size: int
+    backbone_config: VJEPA2Config,
+    head: HeadConfig,
+    train: HeadTrainConfig,
+    image_size: int,
+    *,
+    losses: Mapping[str, extend.LossTerm] | None = None,
 ) -> tuple[Callable[[Array], HeadState], Callable[..., tuple[HeadState, Metrics]]]:
     """Head stage step factory.
 
@@ -247,6 +309,10 @@ def make_head_step(
         head: head architecture.
         train: optimisation and masking settings.
         image_size: backbone input side in pixels.
+        losses: user L_encoder terms ``{name: LossTerm(fn, scale)}``, ``fn`` a pure function
+            of an :class:`~hanoiworld_jax.losses.jepa.EncoderLossInputs` returning ``[]`` or
+            ``[B]``; a built-in's name needs ``replace=True``. Logged as ``loss/<name>``.
+            Checked here (ValueError), not when the step is traced.
 
     Returns:
         ``init(key) -> HeadState`` (jitted) and
@@ -254,6 +320,7 @@ def make_head_step(
         uint8 ``[B, H, W, 3]`` or clips ``[B, 2, H, W, 3]``.
         The backbone parameters are an argument (frozen, never updated or differentiated).
     """
+    terms = head_loss_terms(losses)
     backbone = VisionTransformer(backbone_config)
     grid = token_grid(backbone_config, image_size)
     check_pooling(head, grid)
@@ -294,6 +361,7 @@ def make_head_step(
             grid,
             head,
             train.loss_scales,
+            terms,
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

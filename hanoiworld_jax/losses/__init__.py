@@ -2,10 +2,13 @@
 
 World-model losses live in :mod:`hanoiworld_jax.losses.world_model`, actor-critic losses and
 ``lambda_return`` in :mod:`hanoiworld_jax.losses.actor_critic`; the JEPA encoder losses are
-imported from :mod:`hanoiworld_jax.losses.jepa` directly.
+imported from :mod:`hanoiworld_jax.losses.jepa` directly. :class:`LossTerm` and the inputs
+containers are the registries' extension point (:mod:`hanoiworld_jax.losses.extend`): user terms
+as pure functions, passed to ``make_agent`` or ``make_head_step``.
 """
 
 from hanoiworld_jax.losses.actor_critic import (
+    ActorCriticLossInputs,
     ActorCriticLossScales,
     actor_critic_loss,
     actor_loss,
@@ -15,7 +18,9 @@ from hanoiworld_jax.losses.actor_critic import (
     slow_critic_loss,
     update_return_scale,
 )
+from hanoiworld_jax.losses.extend import LossTerm
 from hanoiworld_jax.losses.world_model import (
+    WorldModelLossInputs,
     WorldModelLossScales,
     continuation_loss,
     dynamics_loss,
@@ -28,7 +33,10 @@ from hanoiworld_jax.losses.world_model import (
 )
 
 __all__ = [
+    "ActorCriticLossInputs",
     "ActorCriticLossScales",
+    "LossTerm",
+    "WorldModelLossInputs",
     "WorldModelLossScales",
     "actor_critic_loss",
     "actor_loss",

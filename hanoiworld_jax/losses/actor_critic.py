@@ -13,6 +13,10 @@ The paper's Algorithm 1 (``alg:actor_critic``), following DreamerV3:
 N is the number of imagination starts (B*T), H the horizon. Every term is multiplied by a
 per-step weight (the cumulative predicted continue, DreamerV3) that callers pass in with its
 gradient stopped.
+
+Users extend or replace these terms without editing the package: a
+:class:`~hanoiworld_jax.losses.extend.LossTerm` receives an :class:`ActorCriticLossInputs` and
+returns ``[N, H]`` (see :mod:`hanoiworld_jax.losses.extend`).
 """
 
 from __future__ import annotations
@@ -20,14 +24,61 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
+from hanoiworld_jax.losses.extend import scale_names, scale_values
 from hanoiworld_jax.nets import dists
 
 Array = jax.Array
 LossFn = Callable[[Mapping[str, Array]], Array]
 """``(inputs) -> [N, H]`` per-step loss."""
+
+
+@flax.struct.dataclass
+class ActorCriticLossInputs:
+    """What a user actor-critic term (``LossTerm.fn``) receives: batch-major ``[N, H, ...]``.
+
+    N = B*T imagination starts (one per replayed step, row-major over [B, T]), H the horizon;
+    index t is imagined step t. Built inside the actor-critic gradient: fields marked "grad
+    actor" carry gradients to ``params["actor"]``, "grad critic" to ``params["critic"]``; the
+    rest (the world model's predictions included: it is frozen for this update) are constants.
+
+    Attributes:
+        feat: [N, H+1, F] imagined features f_0 .. f_H (f_0: the posterior state of the start).
+        action: [N, H] int32 (discrete) or [N, H, A] float32 (continuous) imagined actions a_t.
+        actor_out: [N, H, A] logits (discrete) or [N, H, 2A] mean and std pre-activations
+            (continuous) of the actor at f_0 .. f_{H-1} (grad actor).
+        log_prob: [N, H] log pi(a_t|f_t) (grad actor).
+        entropy: [N, H] H(pi(.|f_t)) (grad actor).
+        critic_logits: [N, H, K] two-hot critic logits at f_0 .. f_{H-1} (grad critic).
+        value: [N, H] the critic's mean V(f_t) (constant).
+        slow_value: [N, H] the slow (EMA) critic's mean at f_t.
+        returns: [N, H] lambda-returns G_t.
+        reward: [N, H] predicted r_{t+1} of the state after step t.
+        cont: [N, H] predicted continue probability c_{t+1}.
+        weight: [N, H] cumulative predicted continue of step t (0 for a terminal start); the
+            built-in terms multiply by it, so should a term that ignores steps past an
+            imagined termination.
+        return_scale: [] S, this update's EMA of the returns' 5th-95th percentile range.
+        bins: [K] symlog-space bin centres of the critic.
+    """
+
+    feat: Array
+    action: Array
+    actor_out: Array
+    log_prob: Array
+    entropy: Array
+    critic_logits: Array
+    value: Array
+    slow_value: Array
+    returns: Array
+    reward: Array
+    cont: Array
+    weight: Array
+    return_scale: Array
+    bins: Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,6 +233,9 @@ def make_actor_critic_losses(*, bins: Array, entropy_coef: float) -> dict[str, L
     Each entry maps ``inputs`` to an ``[N, H]`` loss; ``inputs`` holds ``log_prob``,
     ``entropy``, ``returns``, ``value``, ``slow_value``, ``weight`` [N, H], ``critic_logits``
     [N, H, K] and ``return_scale`` [].
+    (The RSSM agent passes these time-major, [H, N]: every built-in term is elementwise and
+    then averaged, so the order does not matter. User terms get a batch-major
+    :class:`ActorCriticLossInputs`.)
 
     Args:
         bins: [K] value bins (symlog space).
@@ -209,7 +263,7 @@ def make_actor_critic_losses(*, bins: Array, entropy_coef: float) -> dict[str, L
 
 def actor_critic_loss(
     losses: Mapping[str, LossFn],
-    scales: ActorCriticLossScales,
+    scales: ActorCriticLossScales | Mapping[str, float],
     inputs: Mapping[str, Array],
 ) -> tuple[Array, dict[str, Array]]:
     """Weighted sum of the actor-critic losses, mean over steps, and ``loss/<name>`` metrics.
@@ -218,29 +272,32 @@ def actor_critic_loss(
     parameters, so one gradient of this scalar gives both networks their own gradients.
 
     Args:
-        losses: the registry (:func:`make_actor_critic_losses`).
-        scales: weights; fields must equal the registry keys.
+        losses: the registry (:func:`make_actor_critic_losses`, possibly extended by
+            :func:`~hanoiworld_jax.losses.extend.extend_registry`).
+        scales: weights; fields (or, for a mapping, keys) must equal the registry keys.
         inputs: see :func:`make_actor_critic_losses`.
 
     Returns:
         (scalar total, metrics).
     """
-    names = {f.name for f in dataclasses.fields(scales)}
+    names = set(scale_names(scales))
     if set(losses) != names:
         raise ValueError(
             f"loss registry keys {sorted(losses)} do not match ActorCriticLossScales fields "
             f"{sorted(names)}"
         )
+    weights = scale_values(scales)
     total = jnp.zeros(())
     metrics: dict[str, Array] = {}
     for name, fn in losses.items():
         value = jnp.mean(fn(inputs))
         metrics[f"loss/{name}"] = value
-        total = total + getattr(scales, name) * value
+        total = total + weights[name] * value
     return total, metrics
 
 
 __all__ = [
+    "ActorCriticLossInputs",
     "ActorCriticLossScales",
     "actor_critic_loss",
     "actor_loss",

@@ -14,15 +14,22 @@ network. Equation labels refer to the paper's LaTeX source ("Encoder Training" a
 
 :func:`vjepa_l1_loss` is the V-JEPA pretraining objective (L1 between the predictor's outputs
 and layer-normed target-encoder tokens at the target positions).
+
+Users extend or replace the L_encoder terms of the head stage without editing the package: a
+:class:`~hanoiworld_jax.losses.extend.LossTerm` receives an :class:`EncoderLossInputs` and
+returns ``[]`` or ``[B]`` (see :mod:`hanoiworld_jax.losses.extend`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
+import flax.struct
 import jax
 import jax.numpy as jnp
+
+from hanoiworld_jax.losses.extend import scale_names, scale_values
 
 Array = jax.Array
 
@@ -144,6 +151,33 @@ class EncoderLossScales:
                 raise ValueError(f"EncoderLossScales.{field.name} must be >= 0, got {value}")
 
 
+@flax.struct.dataclass
+class EncoderLossInputs:
+    """What a user encoder-head term (``LossTerm.fn``) receives (the head stage's L_encoder).
+
+    Built inside the head's gradient: ``prediction`` carries gradients to the student head
+    (bottleneck, mask token, spatial predictor); the teacher and the frozen backbone's tokens
+    are constants. The built-in terms are batch statistics (scalars); a user term returns a
+    scalar ``[]`` or a per-frame ``[B]``, which is averaged.
+
+    Attributes:
+        prediction: [B, N, D] the student's predicted tokens at every position (grad).
+        target: [B, N, D] the EMA teacher bottleneck's tokens of the full frame.
+        mask: [B, N] bool, True where the patch was masked in the student's view.
+        tokens: [B, N, C] the student's input: frozen-backbone tokens of the visible patches
+            (zeros at masked positions).
+        full_tokens: [B, N, C] frozen-backbone tokens of the full frame (the teacher's view).
+        grid: ``(h, w)`` token grid, ``h * w = N`` (static).
+    """
+
+    prediction: Array
+    target: Array
+    mask: Array
+    tokens: Array
+    full_tokens: Array
+    grid: tuple[int, int] = flax.struct.field(pytree_node=False, default=(0, 0))
+
+
 def _align_term(prediction: Array, target: Array, mask: Array) -> Array:
     return masked_l1_loss(prediction, target, mask)
 
@@ -170,7 +204,8 @@ def encoder_loss(
     prediction: Array,
     target: Array,
     mask: Array,
-    scales: EncoderLossScales = EncoderLossScales(),
+    scales: EncoderLossScales | Mapping[str, float] = EncoderLossScales(),
+    losses: Mapping[str, Callable[[Array, Array, Array], Array]] | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """L_encoder = alpha L_align + beta L_var + gamma L_cov ("Encoder Training").
 
@@ -178,18 +213,30 @@ def encoder_loss(
         prediction: ``[B, N, D]`` the student spatial predictor's output for every token.
         target: ``[B, N, D]`` the EMA teacher bottleneck's tokens of the full frame.
         mask: ``[B, N]`` bool, True where the student's view was masked.
-        scales: the term weights; defaults are the paper's (1.0, 1.0, 0.1).
+        scales: the term weights; defaults are the paper's (1.0, 1.0, 0.1). With ``losses``
+            extended by user terms, a ``{name: scale}`` mapping with the same keys.
+        losses: the registry, ``{name: (prediction, target, mask) -> scalar}``; None is
+            :data:`ENCODER_LOSSES` (extended by
+            :func:`~hanoiworld_jax.losses.extend.extend_registry` for user terms).
 
     Returns:
         ``(total, metrics)``: scalar total loss and ``{"loss/align", "loss/var", "loss/cov",
-        "loss/total"}`` scalars (unweighted terms, weighted total).
+        "loss/total"}`` scalars (unweighted terms, weighted total), plus ``loss/<name>`` of
+        every further registry entry.
     """
+    losses = ENCODER_LOSSES if losses is None else losses
+    if set(losses) != set(scale_names(scales)):
+        raise ValueError(
+            f"encoder loss registry keys {sorted(losses)} do not match the scales "
+            f"{sorted(scale_names(scales))}: every registered loss needs a scale"
+        )
+    weights = scale_values(scales)
     metrics = {}
     total = jnp.zeros((), jnp.float32)
-    for name, term in ENCODER_LOSSES.items():
+    for name, term in losses.items():
         value = term(prediction, target, mask)
         metrics[f"loss/{name}"] = value
-        total = total + getattr(scales, name) * value
+        total = total + weights[name] * value
     metrics["loss/total"] = total
     return total, metrics
 

@@ -14,21 +14,76 @@ named losses (:func:`make_world_model_losses`) pairs with :class:`WorldModelLoss
 field names must equal the registry keys; :func:`world_model_loss` reports ``loss/<name>`` plus
 ``loss/kl`` (the raw KL(q || p), no free bits) and ``loss/model`` (the weighted total): the six
 curves of the paper's appendix and the embedding decoder's.
+
+Users extend or replace these terms without editing the package: a
+:class:`~hanoiworld_jax.losses.extend.LossTerm` receives a :class:`WorldModelLossInputs` and
+returns ``[B, T]`` (see :mod:`hanoiworld_jax.losses.extend`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
+from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
+from hanoiworld_jax.losses.extend import scale_names, scale_values
 from hanoiworld_jax.nets import dists
 
 Array = jax.Array
 LossFn = Callable[[Mapping[str, Array], Mapping[str, Array]], Array]
 """``(outputs, targets) -> [B, T]`` per-step loss."""
+
+
+@flax.struct.dataclass
+class WorldModelLossInputs:
+    """What a user world-model term (``LossTerm.fn``) receives: batch-major ``[B, T, ...]``.
+
+    Built once per world-model loss evaluation, inside the world model's gradient: the fields
+    marked "grad" carry gradients to the world-model parameters (``params["world_model"]``:
+    the observation model, the RSSM, the reward and continue heads); the rest are data.
+
+    Attributes:
+        batch: the replayed :class:`~hanoiworld_jax.types.Batch` as passed to the train step
+            (``action``, ``reward``, ``is_first``, ``is_last``, ``is_terminal`` [B, T], the
+            observation under the observation model's key, and any extra keys).
+        obs: [B, T, *obs_shape] the observation (HanoiWorld: the embedding [B, T, E]; pixels:
+            uint8 frames [B, T, 64, 64, 3]); the decoder's target.
+        embed: [B, T, E'] float32, the observation model's encoding the posterior reads
+            (identity on HanoiWorld's embedding; the CNN's output for pixels: grad).
+        deter: [B, T, D] posterior GRU states h_t (grad).
+        stoch: [B, T, S, K] straight-through one-hot posterior samples z_t (grad).
+        feat: [B, T, D + S*K] features f_t = (h_t, z_t) the heads read (grad).
+        post_log_probs: [B, T, S, K] log q(z_t|h_t, x_t) (grad).
+        prior_log_probs: [B, T, S, K] log p(z_t|h_t) (grad).
+        decoded: the decoder's prediction from f_t (HanoiWorld: [B, T, E] symlog embedding;
+            pixels: [B, T, 64, 64, 3] in [-0.5, 0.5] space) (grad).
+        reward_logits: [B, T, K_r] two-hot reward logits over ``bins`` (grad).
+        cont_logit: [B, T] continue logit (grad).
+        reward: [B, T] float32 observed rewards r_t (the reward term's target).
+        cont: [B, T] float32 targets c_t = 1 - is_terminal_t.
+        is_first: [B, T] bool, o_t starts an episode (the RSSM state was reset there).
+        bins: [K_r] symlog-space bin centres of the reward head.
+    """
+
+    batch: Mapping[str, Array]
+    obs: Array
+    embed: Array
+    deter: Array
+    stoch: Array
+    feat: Array
+    post_log_probs: Array
+    prior_log_probs: Array
+    decoded: Any
+    reward_logits: Array
+    cont_logit: Array
+    reward: Array
+    cont: Array
+    is_first: Array
+    bins: Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,8 +233,12 @@ def make_world_model_losses(
 
 
 def check_scales_match(losses: Mapping[str, LossFn], scales: object) -> None:
-    """Raise ValueError unless the registry keys equal the scales dataclass's field names."""
-    names = {f.name for f in dataclasses.fields(scales)}  # type: ignore[arg-type]
+    """Raise ValueError unless the registry keys equal the scales' names.
+
+    ``scales`` is the scales dataclass (its field names) or, for a registry extended with user
+    terms, a ``{name: scale}`` mapping (its keys).
+    """
+    names = set(scale_names(scales))
     if set(losses) != names:
         raise ValueError(
             f"loss registry keys {sorted(losses)} do not match {type(scales).__name__} fields "
@@ -189,15 +248,16 @@ def check_scales_match(losses: Mapping[str, LossFn], scales: object) -> None:
 
 def world_model_loss(
     losses: Mapping[str, LossFn],
-    scales: WorldModelLossScales,
+    scales: WorldModelLossScales | Mapping[str, float],
     outputs: Mapping[str, Array],
     targets: Mapping[str, Array],
 ) -> tuple[Array, dict[str, Array]]:
     """L_model = sum_name scale_name * loss_name per step, and its metrics.
 
     Args:
-        losses: the registry (:func:`make_world_model_losses`).
-        scales: weights; fields must equal the registry keys.
+        losses: the registry (:func:`make_world_model_losses`, possibly extended by
+            :func:`~hanoiworld_jax.losses.extend.extend_registry`).
+        scales: weights; fields (or, for a mapping, keys) must equal the registry keys.
         outputs: network outputs, see :func:`make_world_model_losses`.
         targets: targets, see :func:`make_world_model_losses`.
 
@@ -206,12 +266,13 @@ def world_model_loss(
         ``loss/model`` (mean of total).
     """
     check_scales_match(losses, scales)
+    weights = scale_values(scales)
     total = None
     metrics: dict[str, Array] = {}
     for name, fn in losses.items():
         value = fn(outputs, targets)
         metrics[f"loss/{name}"] = jnp.mean(value)
-        weighted = getattr(scales, name) * value
+        weighted = weights[name] * value
         total = weighted if total is None else total + weighted
     metrics["loss/kl"] = jnp.mean(
         kl_divergence(outputs["post_log_probs"], outputs["prior_log_probs"])
@@ -227,6 +288,7 @@ def default_world_model_losses(bins: Array, free_bits: float) -> dict[str, LossF
 
 __all__ = [
     "LossFn",
+    "WorldModelLossInputs",
     "WorldModelLossScales",
     "check_scales_match",
     "continuation_loss",
