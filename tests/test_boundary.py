@@ -12,7 +12,16 @@ import hanoiworld_jax
 DEVICE_PACKAGES = ("nets", "losses", "agents", "vjepa2")
 # Host modules inside device packages: conversion reads torch checkpoints (lazily, but still host).
 HOST_MODULES = {"hanoiworld_jax.vjepa2.convert", "hanoiworld_jax.vjepa2.io"}
-FORBIDDEN = ("gymnasium", "highway_env", "pygame", "torch", "transformers", "safetensors")
+FORBIDDEN = (
+    "gymnasium",
+    "highway_env",
+    "pygame",
+    "torch",
+    "transformers",
+    "safetensors",
+    # distrax brings TFP's JAX substrate; TensorFlow itself must stay out.
+    "tensorflow",
+)
 
 
 def device_modules() -> list[str]:

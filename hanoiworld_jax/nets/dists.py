@@ -1,18 +1,42 @@
-"""Distributions as plain functions on arrays (device world: pure, keys passed explicitly).
+"""Distributions of the world model and the actor (device world: pure, keys passed explicitly).
 
-DreamerV3's distribution toolkit, written out: symlog/symexp squashing, two-hot encodings over
-evenly spaced symlog bins (reward and value heads), categoricals with a uniform mix
-("unimix") and straight-through one-hot samples (RSSM latents, discrete actor), and the
-bounded normal of the continuous actor.
+distrax provides the distributions; this module adds what it lacks and one sampling change.
 
-Categorical samples use inverse-CDF sampling with one uniform per categorical instead of one
-Gumbel per class: the RSSM draws 32 categoricals of 32 classes for every one of the B*T
-imagination starts at every step, and generating 32x fewer random numbers is a measurable
-share of the step on XLA:CPU.
+- Categorical latents and the discrete actor: :class:`Categorical`, :class:`OneHotCategorical`
+  and :class:`StraightThroughOneHotCategorical` are ``distrax.Categorical``,
+  ``distrax.OneHotCategorical`` and ``distrax.straight_through_wrapper(OneHotCategorical)``;
+  log-probabilities, entropy, mode and KL are distrax's. Sampling is overridden
+  (``_sample_n``): inverse-CDF sampling with one uniform per categorical instead of distrax's
+  ``jax.random.categorical``, which draws one Gumbel per class. The RSSM draws S categoricals
+  of K classes for every one of the B*T imagination starts at every step, and generating K
+  times fewer random numbers is a measurable share of the step on XLA:CPU; it also keeps the
+  samples of a key what they were before distrax (``tests/nets/test_dists_reference.py``).
+  ``sample_from_uniform`` takes the uniforms from the caller, so the RSSM can draw the noise
+  of a whole scan in one call outside it. ``from_log_probs`` skips distrax's re-normalisation
+  of log-probabilities that are normalised already (see :class:`_InverseCdfSampling`).
+- Uniform mix ("unimix", DreamerV3's 1%) by hand: :func:`unimix_log_probs` returns the
+  mixture's log-probabilities, which the distributions above take as logits. distrax has no
+  equivalent (``EpsilonGreedy`` mixes a uniform into the argmax, not into the softmax).
+- The continuous actor's diagonal Normal: :func:`bounded_normal` is
+  ``distrax.Independent(distrax.Normal(mean, std), 1)``; :func:`bounded_normal_params` (the
+  tanh'd mean, the sigmoid-bounded std) stays by hand. No distrax bijector fits: both squash
+  network outputs into parameters, while a bijector transforms the random variable (a tanh
+  bijector would make a TanhNormal, another distribution with other log-probabilities).
+- By hand, with no distrax counterpart: symlog/symexp and the two-hot encoding over evenly
+  spaced symlog bins (reward and value heads).
+
+The RSSM and the losses exchange log-probability arrays [..., S, K] (pytrees of arrays at the
+boundaries); :func:`categorical_kl` and :func:`categorical_entropy` evaluate distrax on them.
+distrax's KL and entropy apply ``log_softmax`` to their logits once more; on the quick preset's
+[16, 32, 16, 16] latents that makes the KL terms' forward and backward pass about 1.8x the
+hand-written formula's (a few milliseconds of an update that takes about a second on XLA:CPU).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+import distrax
 import jax
 import jax.numpy as jnp
 
@@ -119,67 +143,116 @@ def unimix_log_probs(logits: Array, unimix: float) -> Array:
     return jnp.log(probs)
 
 
-def sample_categorical(key: Array, log_probs: Array) -> Array:
-    """Class indices drawn from normalised categoricals by inverse-CDF sampling.
+def _inverse_cdf_index(uniform: Array, probs: Array) -> Array:
+    """[...] uniforms in [0, 1), [..., K] probabilities -> [...] int32 indices.
 
-    Args:
-        key: PRNG key.
-        log_probs: [..., K] normalised log-probabilities.
-
-    Returns:
-        [...] int32 indices.
+    The index is the number of classes whose cumulative probability is <= the uniform.
     """
-    uniform = jax.random.uniform(key, log_probs.shape[:-1])
-    return categorical_from_uniform(uniform, log_probs)
-
-
-def categorical_from_uniform(uniform: Array, log_probs: Array) -> Array:
-    """Inverse-CDF categorical sample from given uniforms (so a sampler can batch its noise).
-
-    Args:
-        uniform: [...] float32 in [0, 1).
-        log_probs: [..., K] normalised log-probabilities.
-
-    Returns:
-        [...] int32 indices: the number of classes whose cumulative probability is <= uniform.
-    """
-    cdf = jnp.cumsum(jnp.exp(log_probs), axis=-1)
+    cdf = jnp.cumsum(probs, axis=-1)
     index = jnp.sum(cdf <= uniform[..., None], axis=-1)
     # Rounding can leave cdf[-1] slightly below 1; never return an index past the last class.
-    return jnp.minimum(index, log_probs.shape[-1] - 1).astype(jnp.int32)
+    return jnp.minimum(index, probs.shape[-1] - 1).astype(jnp.int32)
 
 
-def straight_through_onehot(index: Array, log_probs: Array) -> Array:
-    """One-hot of a sample whose gradient is that of the probabilities (straight-through).
+class _InverseCdfSampling:
+    """What :class:`Categorical` and :class:`OneHotCategorical` change in distrax's classes.
 
-    Args:
-        index: [...] int32 sampled classes.
-        log_probs: [..., K] normalised log-probabilities the sample was drawn from.
-
-    Returns:
-        [..., K] float32: the one-hot forward, d/dprobs backward.
+    - ``_sample_n`` draws one uniform per categorical and calls ``sample_from_uniform``.
+    - :meth:`from_log_probs` builds the distribution from normalised log-probabilities without
+      distrax's ``log_softmax`` of its logits, and ``probs`` is ``exp(logits)`` rather than
+      ``softmax(logits)``: on normalised logits both are identities up to rounding, and inside
+      the imagination scan they cost time (measured on the 2-core CPU: straight-through
+      sampling of [512, 16, 16] latents took 1.4-2x as long with them, forward and backward).
     """
-    onehot = jax.nn.one_hot(index, log_probs.shape[-1], dtype=log_probs.dtype)
-    probs = jnp.exp(log_probs)
-    return onehot + probs - jax.lax.stop_gradient(probs)
+
+    _logits: Array | None
+    _probs: Array | None
+
+    @classmethod
+    def from_log_probs(cls, log_probs: Array, **kwargs: Any) -> Any:
+        """The distribution of normalised ``log_probs`` [..., K] (e.g. :func:`unimix_log_probs`).
+
+        The caller guarantees normalisation; the log-probabilities are used as they are.
+        """
+        dist = cls(logits=log_probs, **kwargs)
+        # distrax normalised them again in __init__; under jit that result is dead code.
+        dist._logits = log_probs
+        return dist
+
+    @property
+    def probs(self) -> Array:
+        """[..., K] class probabilities."""
+        if self._probs is not None:
+            return self._probs
+        return jnp.exp(self._logits)  # distrax keeps logits normalised: exp is the softmax
+
+    def sample_from_uniform(self, uniform: Array) -> Array:
+        """Samples for given [...] uniforms in [0, 1); each subclass says of which form."""
+        raise NotImplementedError
+
+    def _sample_n(self, key: Array, n: int) -> Array:
+        # For n == 1 these are the uniforms of jax.random.uniform(key, batch_shape).
+        return self.sample_from_uniform(jax.random.uniform(key, (n,) + self.probs.shape[:-1]))
+
+
+class Categorical(_InverseCdfSampling, distrax.Categorical):
+    """``distrax.Categorical`` whose samples use one uniform per categorical (inverse CDF).
+
+    Build it as distrax (``logits`` or ``probs`` [..., K], and the samples' ``dtype``: pass
+    ``jnp.int32`` for class indices, distrax's default is ``int``) or with
+    :meth:`from_log_probs`.
+    """
+
+    def sample_from_uniform(self, uniform: Array) -> Array:
+        """Class indices for given uniforms: [...] float32 in [0, 1) -> [...] ``dtype``."""
+        return _inverse_cdf_index(uniform, self.probs).astype(self._dtype)
+
+
+class OneHotCategorical(_InverseCdfSampling, distrax.OneHotCategorical):
+    """``distrax.OneHotCategorical`` sampled like :class:`Categorical`; float32 one-hots.
+
+    Build it as distrax (``logits`` or ``probs`` [..., K], and ``dtype``: float32 here by
+    default, so that a straight-through gradient can be added to the samples) or with
+    :meth:`from_log_probs`.
+    """
+
+    def __init__(
+        self, logits: Array | None = None, probs: Array | None = None, dtype: Any = jnp.float32
+    ):
+        super().__init__(logits=logits, probs=probs, dtype=dtype)
+
+    def sample_from_uniform(self, uniform: Array) -> Array:
+        """One-hot samples for given uniforms: [...] float32 in [0, 1) -> [..., K] ``dtype``."""
+        index = _inverse_cdf_index(uniform, self.probs)
+        return jax.nn.one_hot(index, self.num_categories, dtype=self._dtype)
+
+
+class StraightThroughOneHotCategorical(distrax.straight_through_wrapper(OneHotCategorical)):
+    """One-hot samples whose gradient is that of the probabilities (straight-through).
+
+    ``sample(seed=...)`` is distrax's ``straight_through_wrapper`` around
+    :class:`OneHotCategorical`. :meth:`sample_from_uniform` applies the same estimator,
+    ``sample + (probs - stop_gradient(probs))``, to caller-drawn uniforms, which the wrapper
+    cannot take; a test checks that both give the same values and gradients for one key.
+    """
+
+    def sample_from_uniform(self, uniform: Array) -> Array:
+        """[...] float32 uniforms -> [..., K] float32: the one-hot forward, d/dprobs backward."""
+        sample = super().sample_from_uniform(uniform)
+        probs = self.probs
+        # As distrax: the bracket is exactly 0 forward, so the forward value is the one-hot.
+        return sample + (probs - jax.lax.stop_gradient(probs))
 
 
 def categorical_kl(log_probs_q: Array, log_probs_p: Array) -> Array:
-    """KL(q || p) of categoricals, summed over the last axis.
-
-    Args:
-        log_probs_q: [..., K] normalised log-probabilities of q.
-        log_probs_p: [..., K] normalised log-probabilities of p.
-
-    Returns:
-        [...] float32 KL divergences in nats.
-    """
-    return jnp.sum(jnp.exp(log_probs_q) * (log_probs_q - log_probs_p), axis=-1)
+    """KL(q || p) of categoricals given as [..., K] log-probabilities -> [...] nats (distrax)."""
+    q, p = Categorical.from_log_probs(log_probs_q), Categorical.from_log_probs(log_probs_p)
+    return q.kl_divergence(p)
 
 
 def categorical_entropy(log_probs: Array) -> Array:
-    """Entropy of normalised categoricals over the last axis: [..., K] -> [...]."""
-    return -jnp.sum(jnp.exp(log_probs) * log_probs, axis=-1)
+    """Entropy of categoricals given as [..., K] log-probabilities -> [...] nats (distrax)."""
+    return Categorical.from_log_probs(log_probs).entropy()
 
 
 def bounded_normal_params(
@@ -202,12 +275,20 @@ def bounded_normal_params(
     return mean, std
 
 
-def normal_log_prob(x: Array, mean: Array, std: Array) -> Array:
-    """log N(x; mean, std) summed over the last (action) axis: [..., A] -> [...]."""
-    z = (x - mean) / std
-    return jnp.sum(-0.5 * z**2 - jnp.log(std) - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+def bounded_normal(
+    raw_mean: Array, raw_std: Array, min_std: float, max_std: float
+) -> distrax.Independent:
+    """The diagonal Normal of :func:`bounded_normal_params`, events over the last axis.
 
+    Args:
+        raw_mean: [..., A] network outputs.
+        raw_std: [..., A] network outputs.
+        min_std: lower std bound.
+        max_std: upper std bound.
 
-def normal_entropy(std: Array) -> Array:
-    """Entropy of a diagonal Normal summed over the last axis: [..., A] -> [...]."""
-    return jnp.sum(0.5 * jnp.log(2.0 * jnp.pi * jnp.e) + jnp.log(std), axis=-1)
+    Returns:
+        A distribution with batch shape [...] and event shape [A]: ``log_prob`` and
+        ``entropy`` sum over the A action dimensions.
+    """
+    mean, std = bounded_normal_params(raw_mean, raw_std, min_std, max_std)
+    return distrax.Independent(distrax.Normal(mean, std), reinterpreted_batch_ndims=1)

@@ -5,13 +5,15 @@
 - :class:`ContinueHead`: a Bernoulli logit for c_t (``eq:continue_predictor``).
 - :class:`EmbeddingDecoder`: HanoiWorld's decoder of the frozen encoder's embedding (predicts
   symlog(x); the loss is ``losses.world_model.symlog_mse``).
-- :class:`Actor`: raw policy outputs; :func:`policy_sample`, :func:`policy_log_prob`,
-  :func:`policy_entropy` and :func:`policy_mode` turn them into the discrete categorical
-  (1% unimix) or the continuous bounded normal (tanh mean, std in [min_std, max_std]).
+- :class:`Actor`: raw policy outputs; :func:`policy_distribution` turns them into a distrax
+  distribution, the discrete categorical (1% unimix) or the continuous bounded normal (tanh
+  mean, std in [min_std, max_std]); :func:`policy_sample`, :func:`policy_log_prob`,
+  :func:`policy_entropy` and :func:`policy_mode` evaluate it.
 """
 
 from __future__ import annotations
 
+import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -101,9 +103,19 @@ class Actor(nn.Module):
         return MLP(out_dim, self.units, self.layers, zero_init_output=True, name="mlp")(feat)
 
 
-def _normal(raw: Array, cfg: ActorCriticConfig) -> tuple[Array, Array]:
+def policy_distribution(
+    raw: Array, spec: ActionSpec, cfg: ActorCriticConfig
+) -> distrax.Distribution:
+    """pi(.|f) as a distrax distribution: raw [..., A] or [..., 2A] -> batch shape [...].
+
+    Discrete: :class:`dists.Categorical` of int32 indices over the unimix'd logits (samples by
+    inverse CDF). Continuous: :func:`dists.bounded_normal`, events over the A dimensions.
+    """
+    if spec.discrete:
+        log_probs = dists.unimix_log_probs(raw, cfg.unimix)
+        return dists.Categorical.from_log_probs(log_probs, dtype=jnp.int32)
     raw_mean, raw_std = jnp.split(raw, 2, axis=-1)
-    return dists.bounded_normal_params(raw_mean, raw_std, cfg.min_std, cfg.max_std)
+    return dists.bounded_normal(raw_mean, raw_std, cfg.min_std, cfg.max_std)
 
 
 def policy_sample(
@@ -121,36 +133,25 @@ def policy_sample(
         (action vector [N, A] for the dynamics: one-hot, or the sample clipped to [-1, 1];
         the sample itself for :func:`policy_log_prob`: int32 [N] or float32 [N, A] unclipped).
     """
+    sample = policy_distribution(raw, spec, cfg).sample(seed=key)
     if spec.discrete:
-        log_probs = dists.unimix_log_probs(raw, cfg.unimix)
-        index = dists.sample_categorical(key, log_probs)
-        return jax.nn.one_hot(index, spec.size, dtype=jnp.float32), index
-    mean, std = _normal(raw, cfg)
-    sample = mean + std * jax.random.normal(key, mean.shape)
+        return jax.nn.one_hot(sample, spec.size, dtype=jnp.float32), sample
     return jnp.clip(sample, -1.0, 1.0), sample
 
 
 def policy_mode(raw: Array, spec: ActionSpec, cfg: ActorCriticConfig) -> tuple[Array, Array]:
     """The greedy action, in the same ``(vector, sample)`` form as :func:`policy_sample`."""
+    mode = policy_distribution(raw, spec, cfg).mode()
     if spec.discrete:
-        index = jnp.argmax(raw, axis=-1).astype(jnp.int32)
-        return jax.nn.one_hot(index, spec.size, dtype=jnp.float32), index
-    mean, _ = _normal(raw, cfg)
-    return mean, mean
+        return jax.nn.one_hot(mode, spec.size, dtype=jnp.float32), mode
+    return mode, mode
 
 
 def policy_log_prob(raw: Array, sample: Array, spec: ActionSpec, cfg: ActorCriticConfig) -> Array:
     """log pi(a|f): raw [..., A or 2A], sample [...] int32 or [..., A] -> [...]."""
-    if spec.discrete:
-        log_probs = dists.unimix_log_probs(raw, cfg.unimix)
-        return jnp.take_along_axis(log_probs, sample[..., None], axis=-1)[..., 0]
-    mean, std = _normal(raw, cfg)
-    return dists.normal_log_prob(sample, mean, std)
+    return policy_distribution(raw, spec, cfg).log_prob(sample)
 
 
 def policy_entropy(raw: Array, spec: ActionSpec, cfg: ActorCriticConfig) -> Array:
     """H(pi(.|f)): raw [..., A or 2A] -> [...]."""
-    if spec.discrete:
-        return dists.categorical_entropy(dists.unimix_log_probs(raw, cfg.unimix))
-    _, std = _normal(raw, cfg)
-    return dists.normal_entropy(std)
+    return policy_distribution(raw, spec, cfg).entropy()

@@ -176,8 +176,9 @@ class RSSM:
 
     @staticmethod
     def _sample(uniform: Array, log_probs: Array) -> Array:
-        index = dists.categorical_from_uniform(uniform, log_probs)
-        return dists.straight_through_onehot(index, log_probs)
+        """Straight-through one-hot samples [N, S, K] of [N, S] given uniforms."""
+        dist = dists.StraightThroughOneHotCategorical.from_log_probs(log_probs)
+        return dist.sample_from_uniform(uniform)
 
     @staticmethod
     def _reset(
