@@ -1,12 +1,15 @@
 """The ``hanoiworld`` command (host): each subcommand parses a config and calls a library function.
 
 Bad input (an unknown task or policy, a bad config value, a missing file, a wrong checkpoint) ends
-with a one-line ``error: ...`` naming the problem and exit status 2, not a stack trace.
+with a one-line ``error: ...`` naming the problem and exit status 2, not a stack trace; so does a
+run directory that cannot be used (locked by another live ``train``, no checkpoint that
+restores, a damaged queue file, a failed write: a full disk, a permission).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -15,8 +18,18 @@ from typing import Any
 import tyro
 
 from hanoiworld_jax.evaluation import EvalConfig
+from hanoiworld_jax.runlock import RunDirectoryError
 
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, NotADirectoryError)
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    FileNotFoundError,
+    NotADirectoryError,
+    RunDirectoryError,
+)
+STORAGE_ERRNOS = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
+)
+"""OS errors reported as one ``error:`` line (a full disk, a permission): the fix is outside."""
 
 
 def evaluate(cfg: EvalConfig) -> int:
@@ -124,6 +137,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return runner(cfg)
         raise AssertionError(f"no runner for {type(cfg).__name__}")
     except USER_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        if err.errno not in STORAGE_ERRNOS:
+            raise
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -18,6 +18,7 @@ holds it only to draw indices and copy the window out with one fancy-indexing ga
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import queue as queue_lib
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from hanoiworld_jax.atomic import fsync_directory
 from hanoiworld_jax.types import Batch
 
 Spec = dict[str, tuple[tuple[int, ...], np.dtype]]
@@ -41,7 +43,23 @@ FIXED_SPEC: Spec = {
 }
 """Keys every queue stores besides those of its spec."""
 
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
+"""Version 2 adds the ``sha256`` member and the ``checkpoint`` tag; version 1 files still load."""
+_READABLE_VERSIONS = (1, 2)
+
+
+class ReplayFileError(ValueError):
+    """A queue file that cannot be used: truncated, corrupt, failing its checksum."""
+
+
+def _checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """sha256 over the members of a queue file (names, dtypes, shapes and bytes, sorted)."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        array = np.asarray(arrays[name])
+        digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+        digest.update(np.ascontiguousarray(array).reshape(-1).view(np.uint8).data)
+    return digest.hexdigest()
 
 
 def transition_spec(
@@ -138,6 +156,8 @@ class TransitionQueue:
         self._count = np.zeros(self.num_streams, np.int64)
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._lock = threading.Lock()
+        self.saved_with: dict[str, int] | None = None
+        """The ``checkpoint`` counters of the file :meth:`load` read (None: untagged, new)."""
 
     # ----------------------------------------------------------------------------- writing
 
@@ -309,12 +329,23 @@ class TransitionQueue:
 
     # ---------------------------------------------------------------------------- save/load
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, checkpoint: Mapping[str, int] | None = None) -> None:
         """Writes the queue (contents, counters, sampler state) to an ``.npz`` file.
 
         The file is written to a temporary name in the same directory, synced, and renamed
         over ``path``, so a kill leaves either the old file or the new one, never a torn one.
+        It carries a sha256 of its other members (checked by :meth:`load`) and, when given,
+        the counters of the checkpoint it is saved with (:attr:`saved_with` after a load).
         The lock is held while writing (the writer waits; saves are rare).
+
+        Args:
+            path: the file to write.
+            checkpoint: e.g. ``{"updates": 730, "env_steps": 1460}``: which checkpoint this
+                queue belongs to, so that a resume can tell a paired file from a stray one.
+
+        Raises:
+            OSError: the write failed (no space left, permission denied); ``path`` is
+                untouched and no temporary file is left.
         """
         path = os.fspath(path)
         directory = os.path.dirname(os.path.abspath(path))
@@ -330,10 +361,12 @@ class TransitionQueue:
                 "seed": self.seed,
                 "spec": {k: [list(s), d.str] for k, (s, d) in self.spec.items()},
                 "rng_state": self._rng.bit_generator.state,
+                "checkpoint": {k: int(v) for k, v in checkpoint.items()} if checkpoint else None,
             }
             arrays = {f"data/{k}": v[:, :filled] for k, v in self._data.items()}
             arrays["count"] = self._count
             arrays["meta"] = np.array(json.dumps(meta))
+            arrays["sha256"] = np.array(_checksum(arrays))
             handle, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
             try:
                 with os.fdopen(handle, "wb") as file:
@@ -345,24 +378,52 @@ class TransitionQueue:
                 if os.path.exists(tmp):
                     os.remove(tmp)
                 raise
+        fsync_directory(directory)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TransitionQueue:
-        """Reads a queue written by :meth:`save`; sampling continues where it left off."""
-        with np.load(os.fspath(path), allow_pickle=False) as file:
-            meta = json.loads(str(file["meta"]))
-            if meta.get("format_version") != _FORMAT_VERSION:
-                raise ValueError(
-                    f"{path}: queue format {meta.get('format_version')} is not the supported "
-                    f"{_FORMAT_VERSION}."
-                )
+        """Reads a queue written by :meth:`save`; sampling continues where it left off.
+
+        Raises:
+            FileNotFoundError: no file at ``path``.
+            ReplayFileError: the file is truncated, corrupt, of an unknown format, or fails
+                its checksum; the message names the file and what failed.
+        """
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"no transition-queue file {path}")
+        try:
+            with np.load(path, allow_pickle=False) as file:
+                members = {name: file[name] for name in file.files}
+        except Exception as err:  # zipfile, zlib, numpy and OS errors on a damaged file
+            raise ReplayFileError(f"{path} is damaged ({type(err).__name__}: {err})") from None
+        try:
+            meta = json.loads(str(members["meta"]))
+            version = meta.get("format_version")
+        except (KeyError, ValueError, AttributeError) as err:
+            raise ReplayFileError(f"{path} has no readable header ({err})") from None
+        if version not in _READABLE_VERSIONS:
+            raise ReplayFileError(
+                f"{path}: queue format {version} is not a supported one {_READABLE_VERSIONS}."
+            )
+        saved_sum = members.pop("sha256", None)
+        if version >= 2:
+            if saved_sum is None:
+                raise ReplayFileError(f"{path} lacks its sha256 member (a damaged file)")
+            if str(saved_sum) != _checksum(members):
+                raise ReplayFileError(f"{path} fails its sha256 checksum (a damaged file)")
+        try:
             spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in meta["spec"].items()}
             out = cls(meta["capacity"], meta["num_streams"], spec, meta["seed"])
             for key, array in out._data.items():
-                saved = file[f"data/{key}"]
+                saved = members[f"data/{key}"]
                 array[:, : saved.shape[1]] = saved
-            out._count[:] = file["count"]
+            out._count[:] = members["count"]
             out._rng.bit_generator.state = meta["rng_state"]
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise ReplayFileError(f"{path} is inconsistent ({type(err).__name__}: {err})") from None
+        tag = meta.get("checkpoint")
+        out.saved_with = dict(tag) if isinstance(tag, dict) else None
         return out
 
 

@@ -5,20 +5,25 @@ Layout of a bundle directory::
     bundle/
       bundle.json     {"format": "hanoiworld-encoder-bundle", "version": 1, "embed_dim": E,
                        "image_size": S, "clip_frames": 1 | 2, "token_grid": [h, w],
-                       "head": {...HeadConfig...}, "metadata": {...}}
+                       "head": {...HeadConfig...}, "metadata": {...},
+                       "sha256": {"head.msgpack": hex}}
       backbone/       the frozen backbone, written by hanoiworld_jax.vjepa2.save
       head.msgpack    the student head's parameters (bottleneck, spatial predictor, mask token)
 
 It is written into a temporary sibling directory and renamed into place, so a crash never leaves
-a half-written bundle. :func:`load_bundle` gives an :class:`EncoderBundle` whose ``embed`` is
-the jitted batched embedding collectors call once per environment step. ``clip_frames`` says
-what one input is: a still frame (1) or the clip ``(o_{t-1}, o_t)`` (2, see
-:mod:`~hanoiworld_jax.encoder.clips`); bundles written before the field existed are 1.
+a half-written bundle; ``bundle.json`` (and the backbone's ``config.json``) hold a sha256 of each
+parameter file, checked at load, so a file damaged later is an :class:`EncoderBundleError`
+naming it (bundles written before the checksums load unchecked). :func:`load_bundle` gives an
+:class:`EncoderBundle` whose ``embed`` is the jitted batched embedding collectors call once per
+environment step. ``clip_frames`` says what one input is: a still frame (1) or the clip
+``(o_{t-1}, o_t)`` (2, see :mod:`~hanoiworld_jax.encoder.clips`); bundles written before the
+field existed are 1.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -111,10 +116,12 @@ def save_bundle(
         "metadata": dict(metadata or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
+    head_numpy = jax.tree.map(lambda x: np.asarray(x, np.float32), head_params)
+    head_bytes = serialization.msgpack_serialize(head_numpy)
+    meta["sha256"] = {HEAD_FILE: hashlib.sha256(head_bytes).hexdigest()}
     with atomic_directory(path) as tmp:
         vjepa2_io.save(tmp / BACKBONE_DIR, backbone_config, backbone_params)
-        head_numpy = jax.tree.map(lambda x: np.asarray(x, np.float32), head_params)
-        (tmp / HEAD_FILE).write_bytes(serialization.msgpack_serialize(head_numpy))
+        (tmp / HEAD_FILE).write_bytes(head_bytes)
         (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return path
 
@@ -367,9 +374,20 @@ def load_bundle(path: str | Path) -> EncoderBundle:
         )
     file = path / HEAD_FILE
     try:
-        head_params = serialization.msgpack_restore(file.read_bytes())
+        data = file.read_bytes()
     except FileNotFoundError:
         raise EncoderBundleError(f"{file} is missing; re-create the bundle") from None
+    except OSError as err:
+        raise EncoderBundleError(f"{file} cannot be read ({err.strerror})") from None
+    sums = meta.get("sha256")
+    want = sums.get(HEAD_FILE) if isinstance(sums, dict) else None
+    if want is not None and hashlib.sha256(data).hexdigest() != want:
+        raise EncoderBundleError(
+            f"{file} fails its sha256 checksum ({len(data)} bytes: truncated or corrupt); "
+            "re-create the bundle"
+        )
+    try:
+        head_params = serialization.msgpack_restore(data)
     except Exception as err:  # msgpack raises several unrelated types on corrupt data
         raise EncoderBundleError(
             f"{file} is truncated or corrupt ({type(err).__name__}: {err}); re-create the bundle"

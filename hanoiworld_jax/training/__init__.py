@@ -14,10 +14,12 @@ embedding (rounded to float16, as the world model sees it in replay), so no fram
 twice and replayed samples are never re-encoded.
 
 Resume (``--resume``): the complete train state (parameters, optimiser states, slow critic,
-return normalisation, counters, RNG key) comes from the last orbax checkpoint; the transition
-queue is saved beside every checkpoint and reloaded, so no completed work is lost. Episodes in
-flight at the kill are cut: their last stored step is marked truncated. Ctrl-C saves first. A
-non-finite loss stops the run naming the loss, and the last good checkpoint is kept.
+return normalisation, counters, RNG key) comes from the newest orbax checkpoint that restores
+and verifies, with the transition-queue file saved in a pair with it (``replay/<update>.npz``),
+so no completed work is lost; newer damaged checkpoints are named, set aside and recorded.
+Episodes in flight at the kill are cut: their last stored step is marked truncated. Ctrl-C saves
+first. A non-finite loss stops the run naming the loss, and the last good checkpoint is kept.
+One process trains in a run directory at a time (a lock that dies with its process).
 
 The package, one job per module:
 

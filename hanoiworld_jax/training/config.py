@@ -11,6 +11,8 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from hanoiworld_jax.runlock import RunDirectoryError
+
 AGENTS = ("hanoiworld", "dreamerv3", "vqvae")
 """Agents ``hanoiworld train --agent`` knows: HanoiWorld (frozen-encoder embeddings), the
 DreamerV3 pixel baseline (same RSSM and actor-critic, CNN encoder/decoder on the frames) and
@@ -113,7 +115,12 @@ class TrainConfig:
     run_dir: Path | None = None
     """Run directory (default: runs/<agent>_<task>_<preset>_seed<seed>)."""
     resume: bool = False
-    """Continue the run in run_dir from its last checkpoint."""
+    """Continue the run in run_dir from its newest checkpoint that restores (with its paired
+    transition-queue file)."""
+    fresh_replay: bool = False
+    """With --resume: continue from the newest checkpoint that restores with an EMPTY transition
+    queue, ignoring its queue file (the way forward when that file is damaged or missing; the
+    replayed experience is lost, the updates are kept; recorded in meta.json and report.md)."""
     reward: Literal["paper", "env"] = "paper"
     """Reward the agent trains on (both are recorded)."""
     action: Literal["discrete", "continuous"] = "discrete"
@@ -158,6 +165,8 @@ class TrainConfig:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir: the run directory to continue")
+        if self.fresh_replay and not self.resume:
+            raise ValueError("--fresh-replay only applies with --resume (a new run starts empty)")
         if self.agent == "vqvae" and self.action != "discrete":
             raise ValueError(
                 "--agent vqvae takes discrete actions only (PPO with a categorical policy); "
@@ -198,3 +207,8 @@ class TrainConfig:
 
 class NonFiniteLossError(RuntimeError):
     """A loss or gradient became NaN or infinite; the run stops, keeping its last checkpoint."""
+
+
+class RunWriteError(RunDirectoryError):
+    """A checkpoint, queue or log write failed (no space left, permission denied): the run
+    stops, and its last good checkpoint and queue file stay readable for ``--resume``."""

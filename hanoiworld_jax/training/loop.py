@@ -10,6 +10,13 @@
    checkpoint every ``checkpoint_every`` updates. :meth:`Run.save` at the end (and on Ctrl-C).
 4. :func:`evaluate_agent` on held-out seeds and the run report.
 
+The run directory survives damage (README, "Reliability"): one writer at a time
+(:class:`~hanoiworld_jax.runlock.RunLock`); every checkpoint is paired with its own queue file
+``replay/<update>.npz`` (tagged with the checkpoint's counters, checksummed, pruned with the
+checkpoints; ``replay.npz`` is a hard link to the newest); ``--resume`` takes the newest
+checkpoint whose state and queue both verify, sets newer damaged ones aside under ``damaged/``
+and records that in ``meta.json``; a failed write stops the run with a :class:`RunWriteError`.
+
 A :class:`Run` holds what the phases share (the mutable state of one run); each phase is a
 function of it, so a new phase (evaluation during training, another collector backend) is one
 more function, not another branch inside one long loop.
@@ -18,22 +25,44 @@ more function, not another branch inside one long loop.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import functools
+import json
 import logging
 import math
+import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hanoiworld_jax.runlock import RunLock
 from hanoiworld_jax.training.agent import build_agent
-from hanoiworld_jax.training.config import NonFiniteLossError, RunPreset, TrainConfig
+from hanoiworld_jax.training.config import (
+    NonFiniteLossError,
+    RunPreset,
+    RunWriteError,
+    TrainConfig,
+)
 from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.policies import AgentPolicy, RandomPolicy
 from hanoiworld_jax.training.run_eval import evaluate_agent
 
 log = logging.getLogger(__name__)
+
+REPLAY_DIR = "replay"
+"""Run-directory folder of the queue files, one per kept checkpoint: ``replay/<update>.npz``."""
+LATEST_QUEUE = "replay.npz"
+"""The newest queue file (a hard link into ``replay/``); the only queue file of older runs."""
+DAMAGED_DIR = "damaged"
+"""Where ``--resume`` sets aside checkpoints (and their queue files) newer than the one it
+continues from that failed to restore: kept for inspection, never deleted."""
+STORAGE_ERRNOS = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG}
+)
+"""OS errors that mean "this write cannot succeed here": they stop the run with one line."""
 
 
 @dataclasses.dataclass
@@ -65,9 +94,12 @@ class Run:
     counters: Counters
     queue: Any
     queue_path: Path
+    """``replay.npz``: the newest queue file (a hard link to ``replay/<update>.npz``)."""
     collector: Any
     checkpointer: Any
     logger: Any
+    lock: RunLock | None = None
+    """This process's lock on the run directory (held until :func:`train` returns)."""
     bar: Any = None
     timings: dict[str, float] = dataclasses.field(
         default_factory=lambda: {"collect": 0.0, "train": 0.0, "sample": 0.0, "checkpoint": 0.0}
@@ -86,24 +118,86 @@ class Run:
     def done(self) -> bool:
         return self.counters.env_steps >= self.sched.env_steps
 
+    @property
+    def replay_dir(self) -> Path:
+        return self.run_dir / REPLAY_DIR
+
     def save(self) -> None:
         """Checkpoint the train state and the transition queue (skipped if this update is
-        already on disk, e.g. the final save after a periodic one)."""
-        if self.checkpointer.latest_step() == self.counters.updates:
+        already on disk, e.g. the final save after a periodic one).
+
+        Raises:
+            RunWriteError: a write failed (no space left, permission denied); the previous
+                checkpoint and its queue file are untouched.
+        """
+        step = self.counters.updates
+        if self.checkpointer.latest_step() == step:
             return
         t0 = time.perf_counter()
-        # The queue first: a kill between the two leaves a queue newer than the checkpoint
-        # (extra data), never a checkpoint whose counters promise data the queue lacks.
-        self.queue.save(self.queue_path)
-        self.checkpointer.save(
-            self.counters.updates,
-            self.state,
-            {"counters": dataclasses.asdict(self.counters)},
-            force=True,
-        )
-        # Synchronous: the next train step donates (frees) the state buffers being saved.
-        self.checkpointer.wait_until_finished()
+        counters = dataclasses.asdict(self.counters)
+        queue_file = self.replay_dir / f"{step}.npz"
+        # The queue first: a kill between the two leaves an orphan queue file (pruned at the
+        # next save), never a checkpoint without its queue.
+        try:
+            self.queue.save(
+                queue_file, checkpoint={"updates": step, "env_steps": self.counters.env_steps}
+            )
+        except OSError as err:
+            raise RunWriteError(
+                self._write_failed(f"the transition queue {queue_file}", err)
+            ) from err
+        try:
+            self.checkpointer.save(step, self.state, {"counters": counters}, force=True)
+            # Synchronous: the next train step donates (frees) the state buffers being saved.
+            self.checkpointer.wait_until_finished()
+        except Exception as err:  # orbax wraps OS errors in many types
+            raise RunWriteError(
+                self._write_failed(f"checkpoint {step} in {self.checkpointer.directory}", err)
+            ) from err
+        self._prune_queue_files()
+        self._link_latest_queue(queue_file)
         self.timings["checkpoint"] += time.perf_counter() - t0
+
+    def _write_failed(self, what: str, err: BaseException, saving: bool = True) -> str:
+        """The one-line message of a failed write: what, why, and how to go on."""
+        from hanoiworld_jax.checkpoint import error_line
+
+        kept = self.checkpointer.all_steps()
+        if saving:  # a checkpoint of this update, if listed, is the one that failed
+            kept = [s for s in kept if s != self.counters.updates]
+        if kept:
+            good = (
+                f"the last good checkpoint {kept[-1]} and its queue file "
+                f"{self.replay_dir / f'{kept[-1]}.npz'} are intact: free space (or fix the "
+                f"permissions), then `hanoiworld train --resume --run-dir {self.run_dir}`"
+            )
+        else:
+            good = "no checkpoint had been saved yet: fix the cause and start the run again"
+        return f"could not write {what} ({error_line(err)}); the run stops; {good}"
+
+    def _prune_queue_files(self) -> None:
+        """Removes queue files whose checkpoint orbax no longer keeps (and orphans and temp
+        files of killed saves): the queue files are kept in pairs with the checkpoints."""
+        kept = set(self.checkpointer.all_steps())
+        for path in self.replay_dir.iterdir():
+            orphan = path.suffix == ".npz" and path.stem.isdigit() and int(path.stem) not in kept
+            if orphan or path.name.startswith(".tmp-"):
+                path.unlink(missing_ok=True)
+
+    def _link_latest_queue(self, queue_file: Path) -> None:
+        """Points ``replay.npz`` at the newest queue file (a hard link: no second copy)."""
+        tmp = self.run_dir / f".{LATEST_QUEUE}.link-tmp"
+        try:
+            tmp.unlink(missing_ok=True)
+            os.link(queue_file, tmp)
+            os.replace(tmp, self.queue_path)
+        except OSError as err:
+            # No hard links here: drop the alias rather than leave a stale one.
+            self.queue_path.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
+            log.warning(
+                "no %s alias (%s); the queue files are in %s", LATEST_QUEUE, err, self.replay_dir
+            )
 
     def flush_metrics(self) -> None:
         """Writes the pending update's metrics; stops the run on a non-finite loss."""
@@ -122,18 +216,31 @@ class Run:
         if update % self.sched.log_every == 0:
             self.logger.write(update, values, kind="train")
 
-    def close(self) -> None:
-        """Closes the progress bar, collector, checkpointer and logger (timings logged)."""
-        if self.bar is not None:
-            self.bar.close()
-        self.collector.close()
-        self.checkpointer.close()
-        self.logger.write(
-            self.counters.updates,
-            {f"seconds/{k}": v for k, v in self.timings.items()},
-            kind="timing",
-        )
-        self.logger.close()
+    def close(self, quiet: bool = False) -> None:
+        """Closes the progress bar, collector, checkpointer and logger (timings logged).
+
+        Args:
+            quiet: an error is already on its way out (a failed write): failures to close are
+                logged, not raised, so they do not hide it.
+        """
+        steps = [
+            lambda: self.bar is not None and self.bar.close(),
+            self.collector.close,
+            self.checkpointer.close,
+            lambda: self.logger.write(
+                self.counters.updates,
+                {f"seconds/{k}": v for k, v in self.timings.items()},
+                kind="timing",
+            ),
+            self.logger.close,
+        ]
+        for step in steps:
+            try:
+                step()
+            except Exception as err:
+                if not quiet:
+                    raise
+                log.debug("while closing the run: %s", err)
 
 
 def _first_nonfinite(metrics: dict[str, float]) -> str:
@@ -141,27 +248,184 @@ def _first_nonfinite(metrics: dict[str, float]) -> str:
     return ", ".join(bad) if bad else "(a gradient or statistic; no logged loss is non-finite)"
 
 
-def _prepare_run_dir(cfg: TrainConfig) -> Path:
-    """The run directory, refusing to overwrite a run unless ``--resume``."""
+def _prepare_run_dir(cfg: TrainConfig) -> tuple[Path, RunLock]:
+    """The run directory, locked for this process, refusing to overwrite a run unless
+    ``--resume``.
+
+    Raises:
+        RunLockedError: another live process trains in it.
+    """
     run_dir = cfg.out_dir
-    if run_dir.exists() and any(run_dir.iterdir()) and not cfg.resume:
-        if (run_dir / "checkpoints").exists():
-            raise ValueError(
-                f"run directory {run_dir} already holds a run; pass --resume to continue it "
-                "or choose another --run-dir"
-            )
-    run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and not (run_dir / "checkpoints").exists():
         raise FileNotFoundError(f"--resume: {run_dir} has no checkpoints/ to continue from")
-    return run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir).acquire()
+    if not cfg.resume and (run_dir / "checkpoints").exists():
+        lock.release()
+        raise ValueError(
+            f"run directory {run_dir} already holds a run; pass --resume to continue it "
+            "or choose another --run-dir"
+        )
+    return run_dir, lock
 
 
-def open_run(cfg: TrainConfig) -> Run:
+def _check_queue_pair(path: Path, queue: Any, step: int, counters: Counters) -> None:
+    """Raises ReplayFileError unless ``queue`` was saved with checkpoint ``step``."""
+    from hanoiworld_jax.replay import ReplayFileError
+
+    tag = queue.saved_with
+    want = {"updates": counters.updates, "env_steps": counters.env_steps}
+    if tag is not None and {k: tag.get(k) for k in want} != want:
+        raise ReplayFileError(
+            f"{path} belongs to another checkpoint: it was saved at update "
+            f"{tag.get('updates')}, env step {tag.get('env_steps')}, but checkpoint {step} is "
+            f"at update {want['updates']}, env step {want['env_steps']}"
+        )
+
+
+def _load_queue_for(run_dir: Path, step: int, counters: Counters) -> tuple[Any, bool]:
+    """The queue file paired with checkpoint ``step``, checked; (queue, unpaired).
+
+    ``replay/<step>.npz`` first; else ``replay.npz`` when it is tagged with this checkpoint,
+    or untagged (a run written before queue files were paired: assumed to belong to the newest
+    checkpoint, as resumes did then, with a warning).
+
+    Raises:
+        ReplayFileError: the file is damaged, missing, or belongs to another checkpoint.
+    """
+    from hanoiworld_jax.replay import ReplayFileError, TransitionQueue
+
+    paired = run_dir / REPLAY_DIR / f"{step}.npz"
+    latest = run_dir / LATEST_QUEUE
+    if paired.exists():
+        queue = TransitionQueue.load(paired)
+        _check_queue_pair(paired, queue, step, counters)
+        return queue, False
+    if latest.exists():
+        queue = TransitionQueue.load(latest)
+        _check_queue_pair(latest, queue, step, counters)
+        if queue.saved_with is None:
+            log.warning(
+                "%s predates paired queue files: assuming it belongs to checkpoint %d",
+                latest,
+                step,
+            )
+        return queue, queue.saved_with is None
+    raise ReplayFileError(f"{paired}, the queue file of checkpoint {step}, is missing")
+
+
+def _resume(
+    cfg: TrainConfig, run_dir: Path, checkpointer: Any, template: Any
+) -> tuple[Any, Counters, Any, dict[str, Any] | None]:
+    """Restores the newest checkpoint whose state and queue file both verify.
+
+    Newer ones that fail are named in one warning line each and moved to ``damaged/``.
+
+    Returns:
+        (state, counters, queue or None with ``--fresh-replay``, the recovery record for
+        ``meta.json`` or None when the newest checkpoint resumed as it was).
+
+    Raises:
+        CheckpointError: no checkpoint's state restores.
+        ReplayFileError: states restore but no queue file pairs with them (the message gives
+            the ways forward, ``--fresh-replay`` among them).
+    """
+    from hanoiworld_jax.checkpoint import CheckpointError
+    from hanoiworld_jax.replay import ReplayFileError
+
+    restorable: list[int] = []
+
+    def accept(step: int, _state: Any, record: dict[str, Any]) -> Any:
+        try:
+            counters = Counters(**record["counters"])
+        except (KeyError, TypeError) as err:
+            raise CheckpointError(
+                f"{checkpointer.step_directory(step)} has no valid counters in its record "
+                f"({err!r}); it was not written by `hanoiworld train`"
+            ) from None
+        restorable.append(step)
+        if cfg.fresh_replay:
+            return counters, None, False
+        queue, unpaired = _load_queue_for(run_dir, step, counters)
+        return counters, queue, unpaired
+
+    try:
+        restored = checkpointer.restore_newest(template, accept)
+    except CheckpointError as err:
+        if not restorable:
+            raise CheckpointError(f"--resume: {err}") from None
+        raise ReplayFileError(
+            f"--resume: no checkpoint in {checkpointer.directory} has a usable transition "
+            f"queue ({str(err).split(' restores: ', 1)[-1]}). Ways forward: `--resume "
+            f"--fresh-replay` continues from checkpoint {restorable[0]} with an empty queue "
+            "(its replayed experience is lost, its updates kept; recorded in meta.json and "
+            f"report.md), or put back intact copies of the files in {run_dir / REPLAY_DIR}"
+        ) from None
+    if restored is None:
+        raise FileNotFoundError(f"--resume: {run_dir / 'checkpoints'} holds no checkpoint")
+    step, state, _, (counters, queue, unpaired), skipped = restored
+    set_aside = []
+    for bad_step, reason in skipped:
+        dest = checkpointer.set_aside(bad_step, run_dir / DAMAGED_DIR)
+        bad_queue = run_dir / REPLAY_DIR / f"{bad_step}.npz"
+        if bad_queue.exists():
+            os.replace(bad_queue, dest / f"replay-{bad_step}.npz")
+        set_aside.append({"step": bad_step, "reason": reason, "moved_to": str(dest)})
+    if skipped:
+        log.warning(
+            "resuming from checkpoint %d: the %d update(s) after it are redone; the newer "
+            "checkpoint(s) that could not be resumed are kept in %s",
+            step,
+            skipped[0][0] - step,
+            run_dir / DAMAGED_DIR,
+        )
+    if cfg.fresh_replay:
+        log.warning(
+            "--fresh-replay: continuing from checkpoint %d with an empty transition queue", step
+        )
+    recovery = None
+    if skipped or cfg.fresh_replay or unpaired:
+        recovery = {
+            "time": time.time(),
+            "resumed_from_update": step,
+            "env_steps": counters.env_steps,
+            "skipped_checkpoints": set_aside,
+            "fresh_replay": cfg.fresh_replay,
+            "unpaired_replay": unpaired,
+        }
+    return state, counters, queue, recovery
+
+
+def _previous_recoveries(run_dir: Path) -> list[dict[str, Any]]:
+    try:
+        meta = json.loads((run_dir / "meta.json").read_text())
+    except (OSError, ValueError):
+        return []
+    recoveries = meta.get("recoveries") if isinstance(meta, dict) else None
+    return list(recoveries) if isinstance(recoveries, list) else []
+
+
+def open_run(cfg: TrainConfig, losses: Mapping[str, Any] | None = None) -> Run:
     """Phase 1: run directory, observation (encoder bundle), agent, train state, queue, collector.
 
     A fresh run initialises the train state from ``PRNGKey(seed)``; ``--resume`` restores it and
-    the transition queue from the last checkpoint (the episode in flight at the kill is cut).
+    the transition queue from the newest checkpoint that restores with its queue file (the
+    episode in flight at the kill is cut). The run directory stays locked until
+    :func:`train` releases ``run.lock``. ``losses``: user loss terms for :func:`build_agent`
+    (``world_model_losses``, ``actor_critic_losses``).
     """
+    run_dir, lock = _prepare_run_dir(cfg)
+    try:
+        run = _open_locked(cfg, run_dir, losses or {})
+    except BaseException:
+        lock.release()
+        raise
+    run.lock = lock
+    return run
+
+
+def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> Run:
+    """:func:`open_run` once the run directory is locked."""
     import jax
 
     from hanoiworld_jax.agents.registry import agent_module
@@ -172,9 +436,9 @@ def open_run(cfg: TrainConfig) -> Run:
     from hanoiworld_jax.replay import TransitionQueue
 
     sched = cfg.schedule
-    run_dir = _prepare_run_dir(cfg)
+    recoveries = _previous_recoveries(run_dir) if cfg.resume else []
     obs = setup_observation(cfg)
-    agent = build_agent(cfg, obs)
+    agent = build_agent(cfg, obs, **losses)
     api = agent_module(agent)
     write_json_atomic(
         run_dir / "config.json",
@@ -185,7 +449,10 @@ def open_run(cfg: TrainConfig) -> Run:
             "encoder_bundle": obs.bundle_path,
         },
     )
-    write_json_atomic(run_dir / "meta.json", run_meta())
+    meta = run_meta()
+    if recoveries:
+        meta["recoveries"] = recoveries
+    write_json_atomic(run_dir / "meta.json", meta)
 
     root_key = jax.random.PRNGKey(cfg.seed)
     key_init, key_act, key_train, key_eval = jax.random.split(root_key, 4)
@@ -198,18 +465,22 @@ def open_run(cfg: TrainConfig) -> Run:
     spec = {obs.key: obs.spec, "action": (action_shape, action_dtype)}
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=cfg.keep_checkpoints)
     counters = Counters()
-    queue_path = run_dir / "replay.npz"
+    queue_path = run_dir / LATEST_QUEUE
+    queue = None
     if cfg.resume:
-        restored = checkpointer.restore(state)
-        if restored is None:
-            raise FileNotFoundError(f"--resume: {run_dir / 'checkpoints'} holds no checkpoint")
-        state, record = restored
-        counters = Counters(**record["counters"])
-        queue = TransitionQueue.load(queue_path)
-        for stream in range(queue.num_streams):
-            queue.mark_last(stream)  # the episode in flight at the kill is cut
+        try:
+            state, counters, queue, recovery = _resume(cfg, run_dir, checkpointer, state)
+        except BaseException:
+            checkpointer.close()
+            raise
+        if queue is not None:
+            for stream in range(queue.num_streams):
+                queue.mark_last(stream)  # the episode in flight at the kill is cut
+        if recovery is not None:
+            meta["recoveries"] = [*recoveries, recovery]
+            write_json_atomic(run_dir / "meta.json", meta)
         log.info("resumed at update %d, env step %d", counters.updates, counters.env_steps)
-    else:
+    if queue is None:
         queue = TransitionQueue(sched.replay_capacity, sched.num_envs, spec, seed=cfg.seed)
 
     env_fn = functools.partial(make_env, cfg.task, reward=cfg.reward, action=cfg.action)
@@ -355,40 +626,93 @@ def update_phase(run: Run) -> None:
         )
 
 
-def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Runs the whole pipeline; returns the evaluation summary (also in the run directory)."""
+def _storage_failure(run: Run, err: OSError) -> RunWriteError | None:
+    """A write error outside the saves (metrics, TensorBoard, report) as a clean stop."""
+    if err.errno not in STORAGE_ERRNOS:
+        return None
+    where = err.filename or run.run_dir
+    return RunWriteError(run._write_failed(f"to {where}", err, saving=False))
+
+
+def train(
+    cfg: TrainConfig,
+    *,
+    world_model_losses: Mapping[str, Any] | None = None,
+    actor_critic_losses: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Runs the whole pipeline; returns the evaluation summary (also in the run directory).
+
+    Args:
+        cfg: the run's config.
+        world_model_losses: user world-model loss terms ``{name: LossTerm(fn, scale)}`` for the
+            RSSM agents (README, "Extending the losses"); logged as ``loss/<name>``. A resumed
+            run must be given the same terms (they are not saved with it).
+        actor_critic_losses: user actor-critic loss terms, likewise.
+
+    Raises:
+        RunLockedError: another live process trains in the run directory.
+        CheckpointError, ReplayFileError: ``--resume`` found nothing it can continue from.
+        RunWriteError: a checkpoint, queue or log write failed; the last good checkpoint and
+            its queue file stay readable.
+        NonFiniteLossError: a loss became NaN or infinite.
+    """
+    losses = {
+        "world_model_losses": world_model_losses,
+        "actor_critic_losses": actor_critic_losses,
+    }
+    run = open_run(cfg, losses)
+    try:
+        return _train_opened(run)
+    finally:
+        if run.lock is not None:
+            run.lock.release()
+
+
+def _train_opened(run: Run) -> dict[str, Any]:
     from hanoiworld_jax.logging import write_json_atomic
     from hanoiworld_jax.training.report import write_run_report
 
-    run = open_run(cfg)
+    cfg = run.cfg
     interrupted = False
     try:
-        while not run.done:
-            collect_phase(run)
-            update_phase(run)
-        run.flush_metrics()
-        run.save()
-    except KeyboardInterrupt:
-        interrupted = True
-        log.warning("interrupted: saving a checkpoint before exiting")
-        run.flush_metrics()
-        run.save()
-    finally:
-        run.close()
+        try:
+            while not run.done:
+                collect_phase(run)
+                update_phase(run)
+            run.flush_metrics()
+            run.save()
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: saving a checkpoint before exiting")
+            run.flush_metrics()
+            run.save()
+    except BaseException as err:
+        run.close(quiet=True)
+        failure = _storage_failure(run, err) if isinstance(err, OSError) else None
+        if failure is not None:
+            raise failure from err
+        raise
+    run.close()
     if interrupted:
         raise KeyboardInterrupt
 
-    summary = evaluate_agent(
-        cfg,
-        run.agent,
-        run.act_fn,
-        run.state.params,
-        run.obs,
-        run.key_eval,
-        out=run.run_dir / "eval",
-    )
-    write_json_atomic(
-        run.run_dir / "timings.json", {**run.timings, **dataclasses.asdict(run.counters)}
-    )
-    write_run_report(run.run_dir, summary)
+    try:
+        summary = evaluate_agent(
+            cfg,
+            run.agent,
+            run.act_fn,
+            run.state.params,
+            run.obs,
+            run.key_eval,
+            out=run.run_dir / "eval",
+        )
+        write_json_atomic(
+            run.run_dir / "timings.json", {**run.timings, **dataclasses.asdict(run.counters)}
+        )
+        write_run_report(run.run_dir, summary)
+    except OSError as err:
+        failure = _storage_failure(run, err)
+        if failure is None:
+            raise
+        raise failure from err
     return summary

@@ -6,11 +6,14 @@ Writes into the run directory:
   (the paper's appendix figures), plus the embedding decoder loss;
 - ``actor_critic.png``: actor, critic and slow-critic losses, entropy, return scale;
 - ``returns.png``: training episode returns against env steps;
-- ``report.md``: the evaluation table (mean ± std over held-out episodes) and the file list.
+- ``report.md``: the evaluation table (mean ± std over held-out episodes), the file list, and
+  the run's recoveries when a ``--resume`` fell back to an older checkpoint or continued with
+  an empty queue (``--fresh-replay``), from ``meta.json``.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +43,29 @@ VQ_WORLD_MODEL_CURVES = {
     "world_model/loss": "world-model loss",
 }
 """The same for the VQ-VAE + ConvLSTM baseline."""
+
+
+def recovery_lines(run_dir: str | Path) -> list[str]:
+    """One markdown bullet per recovery recorded in ``meta.json`` (none for a clean run)."""
+    try:
+        meta = json.loads((Path(run_dir) / "meta.json").read_text())
+    except (OSError, ValueError):
+        return []
+    lines = []
+    for event in meta.get("recoveries") or []:
+        parts = [f"resumed from checkpoint {event.get('resumed_from_update')}"]
+        skipped = [str(s.get("step")) for s in event.get("skipped_checkpoints") or []]
+        if skipped:
+            parts.append(
+                f"after skipping damaged checkpoint(s) {', '.join(skipped)} (kept in damaged/; "
+                "the updates after the older checkpoint were redone)"
+            )
+        if event.get("fresh_replay"):
+            parts.append("with an empty transition queue (`--fresh-replay`: replay lost)")
+        if event.get("unpaired_replay"):
+            parts.append("with an unpaired `replay.npz` from an older version")
+        lines.append("- " + ", ".join(parts) + ".")
+    return lines
 
 
 def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
@@ -92,6 +118,9 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
         "Video: " + (", ".join(f"`eval/{v.name}`" for v in videos) if videos else "none") + ".",
         "",
     ]
+    recoveries = recovery_lines(run_dir)
+    if recoveries:
+        lines += ["Recoveries (from `meta.json`):", "", *recoveries, ""]
     path = run_dir / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -67,7 +67,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         **{
             k: (Path(v) if k in ("encoder", "run_dir") and v is not None else v)
             for k, v in saved["train"].items()
-            if k in train_fields and k != "resume"
+            if k in train_fields and k not in ("resume", "fresh_replay")
         }
     )
     if eval_cfg.task != train_cfg.task:
@@ -76,14 +76,20 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     agent = build_agent(train_cfg, obs)
     api = agent_module(agent)
     state = api.init_state(agent, jax.random.PRNGKey(0))
-    checkpointer = Checkpointer(run_dir / "checkpoints", keep=train_cfg.keep_checkpoints)
+    if not (run_dir / "checkpoints").is_dir():
+        raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
+    # A reader takes no lock and changes nothing: it may run beside a live `train`, and it
+    # evaluates the newest checkpoint that restores (each damaged newer one is a warning).
+    checkpointer = Checkpointer(
+        run_dir / "checkpoints", keep=train_cfg.keep_checkpoints, read_only=True
+    )
     try:
-        restored = checkpointer.restore(state)
+        restored = checkpointer.restore_newest(state)
     finally:
         checkpointer.close()
     if restored is None:
         raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
-    state, _ = restored
+    _, state, _, _, _ = restored
     policy = EvalAgentPolicy(
         agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )

@@ -4,16 +4,21 @@ A bundle is a directory::
 
     OUT/
       config.json         {"format": "hanoiworld-vjepa2", "version": 1, "config": {...},
-                           "has_predictor": bool, "param_count": int, ...}
+                           "has_predictor": bool, "param_count": int,
+                           "sha256": {"encoder.msgpack": hex, ...}, ...}
       encoder.msgpack     flax.serialization msgpack of the VisionTransformer params
       predictor.msgpack   (optional) the Predictor params
 
 It is written into a temporary sibling directory and renamed into place, so a crash never
 leaves a half-written OUT; an existing bundle at OUT is replaced, anything else is refused.
+``config.json`` holds a sha256 of each parameter file, checked at load, so a file damaged
+later (a cut copy, a lost block, a flipped bit that msgpack would read as another number) is a
+:class:`BundleError` naming it; bundles written before the checksums load unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -160,12 +165,13 @@ def save(
         ),
         "metadata": dict(metadata or {}),
     }
+    files = {ENCODER_FILE: serialization.msgpack_serialize(_to_numpy(params))}
+    if predictor_params is not None:
+        files[PREDICTOR_FILE] = serialization.msgpack_serialize(_to_numpy(predictor_params))
+    meta["sha256"] = {name: hashlib.sha256(data).hexdigest() for name, data in files.items()}
     with atomic_directory(path) as tmp:
-        (tmp / ENCODER_FILE).write_bytes(serialization.msgpack_serialize(_to_numpy(params)))
-        if predictor_params is not None:
-            (tmp / PREDICTOR_FILE).write_bytes(
-                serialization.msgpack_serialize(_to_numpy(predictor_params))
-            )
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return path
 
@@ -213,18 +219,32 @@ def load_config(path: str | Path) -> VJEPA2Config:
     Raises:
         BundleError: if `path` is not a readable bundle.
     """
-    meta = _read_meta(Path(path))
+    return _config_of(Path(path), _read_meta(Path(path)))
+
+
+def _config_of(path: Path, meta: Mapping[str, Any]) -> VJEPA2Config:
     try:
         return VJEPA2Config.from_dict(meta["config"])
     except (KeyError, TypeError, ValueError) as err:
         raise BundleError(f"{Path(path) / CONFIG_FILE} holds an invalid config: {err}") from None
 
 
-def _read_params(file: Path, expected: Mapping[str, Any]) -> dict[str, Any]:
+def _read_params(
+    file: Path, expected: Mapping[str, Any], meta: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     try:
         data = file.read_bytes()
     except FileNotFoundError:
         raise BundleError(f"bundle file {file} is missing; re-create the bundle") from None
+    except OSError as err:
+        raise BundleError(f"bundle file {file} cannot be read ({err.strerror})") from None
+    sums = (meta or {}).get("sha256")
+    want = sums.get(file.name) if isinstance(sums, dict) else None
+    if want is not None and hashlib.sha256(data).hexdigest() != want:
+        raise BundleError(
+            f"{file} fails its sha256 checksum ({len(data)} bytes: truncated or corrupt); "
+            "re-create the bundle"
+        )
     try:
         params = serialization.msgpack_restore(data)
     except Exception as err:  # msgpack raises several unrelated types on corrupt data
@@ -254,8 +274,9 @@ def load(path: str | Path) -> tuple[VisionTransformer, dict[str, Any]]:
             its config.
     """
     path = Path(path)
-    config = load_config(path)
-    params = _read_params(path / ENCODER_FILE, param_shapes(config))
+    meta = _read_meta(path)
+    config = _config_of(path, meta)
+    params = _read_params(path / ENCODER_FILE, param_shapes(config), meta)
     return VisionTransformer(config), params
 
 
@@ -278,5 +299,5 @@ def load_with_predictor(
             "with_predictor=True) or use load()"
         )
     encoder, params = load(path)
-    pred_params = _read_params(path / PREDICTOR_FILE, predictor_param_shapes(encoder.config))
+    pred_params = _read_params(path / PREDICTOR_FILE, predictor_param_shapes(encoder.config), meta)
     return encoder, params, Predictor(encoder.config), pred_params

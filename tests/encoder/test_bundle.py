@@ -163,6 +163,22 @@ def test_load_bundle__truncated_head_file(tmp_path):
         bundle_lib.load_bundle(path)
 
 
+def test_load_bundle__flipped_bit_or_missing_file_is_named(tmp_path):
+    backbone, head = _parts()
+    path = bundle_lib.save_bundle(tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    data = bytearray((path / bundle_lib.HEAD_FILE).read_bytes())
+    data[-3] ^= 0x01  # inside the last float: msgpack would read another number
+    (path / bundle_lib.HEAD_FILE).write_bytes(data)
+    with pytest.raises(bundle_lib.EncoderBundleError, match="head.msgpack fails its sha256"):
+        bundle_lib.load_bundle(path)
+    (path / bundle_lib.HEAD_FILE).unlink()
+    with pytest.raises(bundle_lib.EncoderBundleError, match="head.msgpack is missing"):
+        bundle_lib.load_bundle(path)
+    (path / "backbone" / "encoder.msgpack").unlink()
+    with pytest.raises(bundle_lib.EncoderBundleError, match="backbone/encoder.msgpack is missing"):
+        bundle_lib.load_bundle(path)
+
+
 def test_load_bundle__head_config_that_disagrees_with_params(tmp_path):
     backbone, head = _parts()
     path = bundle_lib.save_bundle(tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64)

@@ -254,6 +254,14 @@ def test_load__bad_bundles_give_clear_errors(bundle, tmp_path):
     with pytest.raises(vjepa2.BundleError, match="truncated or corrupt"):
         vjepa2.load(truncated)
 
+    flipped = tmp_path / "flipped"
+    vjepa2.save(flipped, config, params)
+    data = bytearray((flipped / "encoder.msgpack").read_bytes())
+    data[-3] ^= 0x01  # inside the last float: msgpack alone would read another number
+    (flipped / "encoder.msgpack").write_bytes(data)
+    with pytest.raises(vjepa2.BundleError, match="encoder.msgpack fails its sha256 checksum"):
+        vjepa2.load(flipped)
+
     mismatched = tmp_path / "mismatched"
     vjepa2.save(mismatched, config, params)
     meta = json.loads((mismatched / "config.json").read_text())
