@@ -230,3 +230,35 @@ def test_train__vqvae_debug_run_resumes_and_reevaluates(tmp_path):
 def test_train_config__vqvae_is_discrete_only():
     with pytest.raises(ValueError, match="discrete actions only"):
         TrainConfig(agent="vqvae", action="continuous")
+
+
+def _deter_energy(inputs):
+    """A user world-model term for the tests: mean squared deterministic state, [B, T]."""
+    import jax.numpy as jnp
+
+    return jnp.mean(jnp.square(inputs.deter), axis=-1)
+
+
+def test_train__user_loss_terms_reach_the_run_and_are_logged(tmp_path, bundle):
+    from hanoiworld_jax.losses import LossTerm
+
+    run_dir = tmp_path / "run"
+    train(
+        debug_config(run_dir, bundle, env_steps=30),
+        world_model_losses={"deter_energy": LossTerm(_deter_energy, 0.5)},
+    )
+    records = read_metrics(run_dir / "metrics.jsonl", kind="train")
+    assert records and all(r.get("loss/deter_energy", 0.0) > 0.0 for r in records)
+
+
+def test_build_agent__user_loss_terms_and_the_vqvae_refusal(tmp_path):
+    from hanoiworld_jax.losses import LossTerm
+    from hanoiworld_jax.training import build_agent, setup_observation
+
+    term = {"deter_energy": LossTerm(_deter_energy, 0.5)}
+    cfg = TrainConfig(agent="dreamerv3", preset="debug", run_dir=tmp_path, progress=False)
+    agent = build_agent(cfg, setup_observation(cfg), world_model_losses=term)
+    assert [name for name, _ in agent.world_model_losses] == ["deter_energy"]
+    cfg = dataclasses.replace(cfg, agent="vqvae")
+    with pytest.raises(ValueError, match="no loss registry"):
+        build_agent(cfg, setup_observation(cfg), world_model_losses=term)
