@@ -157,11 +157,18 @@ def is_done(spec: RunSpec, out: Path) -> bool:
 
 def _run_one(spec: RunSpec, budget: Budget, out: str, encoder: str | None) -> dict[str, Any]:
     """Worker: one training run; returns a status record (never raises)."""
+    from hanoiworld_jax.runlock import RunLock, RunLockedError
     from hanoiworld_jax.training import train
 
     run_dir = spec.run_dir(Path(out))
     if run_dir.exists() and not (run_dir / "checkpoints").exists():
-        shutil.rmtree(run_dir)  # died before its first checkpoint: start it afresh
+        # Died before its first checkpoint: start it afresh, unless a live process (another
+        # grid on the same --out) is training it right now.
+        try:
+            with RunLock(run_dir):
+                shutil.rmtree(run_dir)
+        except RunLockedError as exc:
+            return {**dataclasses.asdict(spec), "ok": False, "error": str(exc), "wall_s": 0.0}
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(run_dir / "grid.log")
     logging.getLogger().addHandler(handler)

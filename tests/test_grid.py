@@ -90,3 +90,35 @@ def test_budgets__paper_uses_the_papers_step_budgets():
 def test_run_grid__rejects_unknown_agent(tmp_path):
     with pytest.raises(ValueError, match="unknown agent"):
         grid.run_grid(BUDGET, tmp_path, agents=("ppo",), run_fn=fake_run)
+
+
+def test_run_one__leaves_a_run_that_a_live_process_trains(tmp_path):
+    """A run directory without checkpoints is restarted afresh, but never under a live writer."""
+    import multiprocessing
+
+    from hanoiworld_jax.grid import BUDGETS, RunSpec, _run_one
+
+    spec = RunSpec("hanoiworld", "highway-fast", 0)
+    run_dir = spec.run_dir(tmp_path)
+    run_dir.mkdir(parents=True)
+    (run_dir / "metrics.jsonl").write_text("{}\n")
+    ctx = multiprocessing.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold_lock, args=(str(run_dir), ready, stop))
+    holder.start()
+    try:
+        assert ready.wait(60)
+        status = _run_one(spec, BUDGETS["smoke"], str(tmp_path), None)
+    finally:
+        stop.set()
+        holder.join(30)
+    assert not status["ok"] and "is being trained by" in status["error"]
+    assert (run_dir / "metrics.jsonl").exists()
+
+
+def _hold_lock(run_dir, ready, stop):
+    from hanoiworld_jax.runlock import RunLock
+
+    with RunLock(run_dir):
+        ready.set()
+        stop.wait(60)
