@@ -372,31 +372,13 @@ def load_bundle(path: str | Path) -> EncoderBundle:
             f"{path}: bundle.json says token grid {meta['token_grid']} but the backbone gives "
             f"{list(grid)} at image_size={image_size}"
         )
-    file = path / HEAD_FILE
-    try:
-        data = file.read_bytes()
-    except FileNotFoundError:
-        raise EncoderBundleError(f"{file} is missing; re-create the bundle") from None
-    except OSError as err:
-        raise EncoderBundleError(f"{file} cannot be read ({err.strerror})") from None
-    sums = meta.get("sha256")
-    want = sums.get(HEAD_FILE) if isinstance(sums, dict) else None
-    if want is not None and hashlib.sha256(data).hexdigest() != want:
-        raise EncoderBundleError(
-            f"{file} fails its sha256 checksum ({len(data)} bytes: truncated or corrupt); "
-            "re-create the bundle"
-        )
-    try:
-        head_params = serialization.msgpack_restore(data)
-    except Exception as err:  # msgpack raises several unrelated types on corrupt data
-        raise EncoderBundleError(
-            f"{file} is truncated or corrupt ({type(err).__name__}: {err}); re-create the bundle"
-        ) from None
-    if not isinstance(head_params, dict):
-        raise EncoderBundleError(f"{file} does not hold a parameter tree; re-create the bundle")
-    problems = vjepa2_io.check_param_tree(head_params, head_param_shapes(head, config.width, grid))
-    if problems:
-        raise EncoderBundleError(f"{file} does not match bundle.json: " + "; ".join(problems))
+    head_params = vjepa2_io.read_param_file(
+        path / HEAD_FILE,
+        head_param_shapes(head, config.width, grid),
+        meta.get("sha256"),
+        error=EncoderBundleError,
+        against="bundle.json",
+    )
     embed_dim = meta.get("embed_dim")
     if embed_dim != head.embed_dim():
         raise EncoderBundleError(

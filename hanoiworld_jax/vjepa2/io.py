@@ -229,33 +229,59 @@ def _config_of(path: Path, meta: Mapping[str, Any]) -> VJEPA2Config:
         raise BundleError(f"{Path(path) / CONFIG_FILE} holds an invalid config: {err}") from None
 
 
-def _read_params(
-    file: Path, expected: Mapping[str, Any], meta: Mapping[str, Any] | None = None
+def read_param_file(
+    file: Path,
+    expected: Mapping[str, Any],
+    sums: Any = None,
+    *,
+    error: type[ValueError] = BundleError,
+    against: str = "its config.json",
 ) -> dict[str, Any]:
+    """Reads a msgpack parameter file, checked: present, readable, its sha256 (when ``sums``
+    holds one under the file's name), a parameter tree of the ``expected`` shapes.
+
+    Shared by converted V-JEPA 2 directories and encoder bundles.
+
+    Args:
+        file: the ``.msgpack`` file.
+        expected: ``{name: shape}`` tree the parameters must match.
+        sums: the directory's ``{file name: sha256}`` record (None: written before checksums).
+        error: the exception class raised (its message names the file and the fix).
+        against: what the shapes come from, for the mismatch message.
+
+    Returns:
+        The parameter tree as host arrays.
+    """
     try:
         data = file.read_bytes()
     except FileNotFoundError:
-        raise BundleError(f"bundle file {file} is missing; re-create the bundle") from None
+        raise error(f"bundle file {file} is missing; re-create the bundle") from None
     except OSError as err:
-        raise BundleError(f"bundle file {file} cannot be read ({err.strerror})") from None
-    sums = (meta or {}).get("sha256")
+        raise error(f"bundle file {file} cannot be read ({err.strerror})") from None
     want = sums.get(file.name) if isinstance(sums, dict) else None
     if want is not None and hashlib.sha256(data).hexdigest() != want:
-        raise BundleError(
+        raise error(
             f"{file} fails its sha256 checksum ({len(data)} bytes: truncated or corrupt); "
             "re-create the bundle"
         )
     try:
         params = serialization.msgpack_restore(data)
     except Exception as err:  # msgpack raises several unrelated types on corrupt data
-        raise BundleError(
+        raise error(
             f"{file} is truncated or corrupt ({type(err).__name__}: {err}); re-create the bundle"
         ) from None
     if not isinstance(params, dict):
-        raise BundleError(f"{file} does not hold a parameter tree; re-create the bundle")
+        raise error(f"{file} does not hold a parameter tree; re-create the bundle")
     problems = check_param_tree(params, expected)
     if problems:
-        raise BundleError(f"{file} does not match its config.json: " + "; ".join(problems))
+        raise error(f"{file} does not match {against}: " + "; ".join(problems))
+    return params
+
+
+def _read_params(
+    file: Path, expected: Mapping[str, Any], meta: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    params = read_param_file(file, expected, (meta or {}).get("sha256"))
     return jax.tree_util.tree_map(jnp.asarray, params)
 
 
