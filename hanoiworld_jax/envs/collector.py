@@ -2,7 +2,9 @@
 
 Host world. The collector knows nothing about the driving tasks: it takes an ``env_fn``, a
 picklable zero-argument callable returning a gymnasium env whose observations are uint8
-``[H, W, 3]`` frames (e.g. ``functools.partial(make_env, "highway-fast")``).
+``[H, W, 3]`` frames (e.g. ``functools.partial(make_env, "highway-fast")``), or float ``[D]``
+state vectors stored as ``vector`` (``functools.partial(make_env, "highway-fast",
+obs="kinematics", render=False)``, the state-observation control).
 
 Stepping convention (that of :mod:`hanoiworld_jax.types` and DreamerV3's driver): every
 :meth:`Collector.collect` step calls the policy once on the current observation of every env
@@ -40,7 +42,8 @@ from hanoiworld_jax.replay import TransitionQueue
 log = logging.getLogger(__name__)
 
 Policy = Callable[[np.ndarray, np.ndarray], Any]
-"""``policy(obs [N, H, W, 3] uint8, is_first [N] bool) -> actions [N, ...]`` (host callable)."""
+"""``policy(obs [N, H, W, 3] uint8, is_first [N] bool) -> actions [N, ...]`` (host callable);
+``obs`` is ``[N, D]`` float32 for vector observations."""
 
 SUMMED_INFO_KEYS = ("reward_env", "reward_paper")
 """Numeric info fields summed over an episode into :class:`EpisodeStats`."""
@@ -236,8 +239,8 @@ class Collector:
             ``[H, W, 3]`` observations.
         num_envs: N.
         queue: where steps go (env i -> stream ``streams[i]``), or None to only run episodes
-            (e.g. evaluation). Its spec must hold ``action``, ``frame`` iff ``store_frames``
-            and ``embed`` iff ``encode`` is given.
+            (e.g. evaluation). Its spec must hold ``action``, ``frame`` iff ``store_frames``,
+            ``embed`` iff ``encode`` is given and ``vector`` iff ``store_vector``.
         seed: base seed; env i's k-th episode resets with ``seed + i + N * k``.
         encode: optional ``frames [N, H, W, 3] uint8 -> embeddings [N, E]``, called once per
             step; its output is stored as ``embed`` float16. With ``clip_frames=2`` it gets
@@ -245,6 +248,11 @@ class Collector:
             frame twice at an episode's first step.
         clip_frames: frames per encoder input, 1 or 2 (the encoder bundle's ``clip_frames``).
         store_frames: store the frames as ``frame``.
+        store_vector: the env's observations are float state vectors ``[D]`` (e.g. highway-env
+            Kinematics), stored as ``vector`` float32 and given to the policy as ``[N, D]``;
+            ``store_frames`` then does not apply. Default (None): True iff the queue's spec
+            holds ``vector``, so a caller that builds the queue from an observation's key
+            needs no other switch.
         subprocess: run envs in worker processes; default (None) when N > 1.
         max_restarts: total worker restarts allowed before collection fails.
         streams: queue stream of each env; default ``range(N)``.
@@ -269,11 +277,19 @@ class Collector:
         policy_on_embed: bool = False,
         worker_timeout_s: float | None = 120.0,
         clip_frames: int = 1,
+        store_vector: bool | None = None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
         if policy_on_embed and encode is None:
             raise ValueError("policy_on_embed=True needs an encode function.")
+        if store_vector is None:
+            store_vector = queue is not None and "vector" in queue.spec
+        if store_vector and encode is not None:
+            raise ValueError("store_vector=True takes state vectors as they are: no encode.")
+        self.store_vector = bool(store_vector)
+        # There are no frames to store when the observations are vectors.
+        store_frames = store_frames and not self.store_vector
         self.num_envs = int(num_envs)
         self.seed = int(seed)
         self.queue = queue
@@ -332,12 +348,14 @@ class Collector:
     def _check_queue(self, queue: TransitionQueue) -> None:
         expected = {"action"} | ({"frame"} if self.store_frames else set())
         expected |= {"embed"} if self.encode is not None else set()
+        expected |= {"vector"} if self.store_vector else set()
         have = set(queue.spec) - {"reward", "is_first", "is_last", "is_terminal"}
         if have != expected:
             raise ValueError(
                 f"queue spec keys {sorted(have)} do not match what this collector stores "
-                f"{sorted(expected)} (store_frames={self.store_frames}, encode given: "
-                f"{self.encode is not None}); build the queue with a matching spec."
+                f"{sorted(expected)} (store_frames={self.store_frames}, store_vector="
+                f"{self.store_vector}, encode given: {self.encode is not None}); build the "
+                "queue with a matching spec."
             )
         if self.streams.shape != (self.num_envs,) or len(set(self.streams.tolist())) != len(
             self.streams
@@ -358,6 +376,14 @@ class Collector:
 
     def _check_obs(self, i: int, obs: Any) -> np.ndarray:
         obs = np.asarray(obs)
+        if self.store_vector:
+            if obs.ndim != 1 or not np.issubdtype(obs.dtype, np.floating):
+                raise ValueError(
+                    f"env {i} returned an observation of shape {obs.shape} and dtype "
+                    f"{obs.dtype}; store_vector needs float [D] state vectors (make the env "
+                    "with obs='kinematics')."
+                )
+            return obs.astype(np.float32, copy=False)
         if obs.dtype != np.uint8 or obs.ndim != 3:
             raise ValueError(
                 f"env {i} returned an observation of shape {obs.shape} and dtype {obs.dtype}; "
@@ -466,7 +492,8 @@ class Collector:
 
         Args:
             policy: ``(obs [N, H, W, 3] uint8, is_first [N] bool) -> actions [N, ...]``
-                (with ``policy_on_embed``: ``(embed [N, E], is_first [N])``).
+                (with ``policy_on_embed``: ``(embed [N, E], is_first [N])``; with
+                ``store_vector``: ``(vectors [N, D] float32, is_first [N])``).
             num_steps: policy calls; each writes one step per env into the queue.
 
         Returns:
@@ -514,6 +541,8 @@ class Collector:
                     step["frame"] = obs
                 if embed is not None:
                     step["embed"] = embed.astype(np.float16)
+                if self.store_vector:
+                    step["vector"] = obs
                 self.queue.add_batch(step, streams=self.streams)
 
             # Send everything, then receive everything, so the workers step in parallel.

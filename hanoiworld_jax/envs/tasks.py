@@ -27,10 +27,14 @@ always-SLOWER: highway 200, highway-fast 151, merge / merge-fast 79-84 (ego past
 highway-fast 9-89, merge 20-70, roundabout 8 or 56 (crash or time-out).
 
 Observation: ``uint8 [64, 64, 3]`` (H, W, C), drawn once per policy step by highway-env's
-renderer (see :mod:`hanoiworld_jax.envs.render` for the scale). Actions: ``Discrete(5)``
-meta-actions (0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER), or on the highway tasks
-``Box(-1, 1, (2,))`` [acceleration, steering] mapped to +-5 m/s^2 and +-pi/4 rad. merge-v0 and
-roundabout-v0 crash on 2-D continuous actions in highway-env 1.12.1 and are refused.
+renderer (see :mod:`hanoiworld_jax.envs.render` for the scale); or, with ``obs="kinematics"``
+(the state-observation control), highway-env's Kinematics observation flattened to ``float32
+[42]`` in [-1, 1] (:data:`KINEMATICS_FEATURES` of the ego and its 5 nearest vehicles, see
+:func:`kinematics_observation_config`), with the frame, when ``render=True``, in
+``info["frame"]`` for videos. Actions: ``Discrete(5)`` meta-actions (0 LANE_LEFT, 1 IDLE,
+2 LANE_RIGHT, 3 FASTER, 4 SLOWER), or on the highway tasks ``Box(-1, 1, (2,))``
+[acceleration, steering] mapped to +-5 m/s^2 and +-pi/4 rad. merge-v0 and roundabout-v0 crash
+on 2-D continuous actions in highway-env 1.12.1 and are refused.
 
 Rewards: ``reward="paper"`` (default; :mod:`hanoiworld_jax.envs.reward`) or ``reward="env"``
 (highway-env's own). Both are in ``info`` on every step, with the shaped terms, so one run
@@ -72,14 +76,47 @@ LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 
 REWARD_MODES: tuple[str, ...] = ("paper", "env")
 ACTION_MODES: tuple[str, ...] = ("discrete", "continuous")
+OBS_MODES: tuple[str, ...] = ("frames", "kinematics")
+"""``obs`` values: rendered 64x64 RGB frames, or highway-env's Kinematics state vector."""
 
 # Keys of the highway-env config that make_env owns: the observation is replaced by our frames
-# and the action type is chosen with make_env's ``action`` argument.
+# (or set to Kinematics with ``obs="kinematics"``) and the action type is chosen with
+# make_env's ``action`` argument.
 _RESERVED_KEYS = ("observation", "action")
 # highway-env computes this observation on every step; an empty attribute list makes it free
 # (the default Kinematics observation builds a pandas table each step). Dynamics do not depend
 # on the observation type.
 _CHEAP_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
+
+KINEMATICS_FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+"""Per-vehicle features of the kinematics observation: highway-env's defaults (presence, x,
+y, vx, vy) plus the heading as (cos, sin), which the roundabout needs (a bounded encoding)."""
+KINEMATICS_VEHICLES = 6
+"""Rows of the kinematics observation: the ego, then its 5 nearest vehicles (zero rows when
+fewer are within highway-env's perception distance, 200 m)."""
+KINEMATICS_DIM = KINEMATICS_VEHICLES * len(KINEMATICS_FEATURES)
+"""Width of the flattened kinematics observation (42)."""
+# Normalisation ranges ([min, max] -> [-1, 1], then clipped), fixed per road so that every
+# episode is scaled alike (highway-env's default derives them from the ego's lane count at
+# each reset). Straight roads: x covers the perception range that matters (+-100 m), y the
+# widest road and the merge ramp (+-16 m = 4 lanes), speeds Vehicle.MAX_SPEED (+-40 m/s).
+# The roundabout: roundabout-v0's own +-100 m (the ring and its access roads) and speeds
+# +-20 m/s (the ego's target speeds are 0, 8, 16 m/s; relative speeds reach 2x that only
+# head-on, where the clip costs little).
+_KINEMATICS_RANGES: dict[str, dict[str, list[float]]] = {
+    "straight": {
+        "x": [-100.0, 100.0],
+        "y": [-16.0, 16.0],
+        "vx": [-40.0, 40.0],
+        "vy": [-40.0, 40.0],
+    },
+    "roundabout-v0": {
+        "x": [-100.0, 100.0],
+        "y": [-100.0, 100.0],
+        "vx": [-20.0, 20.0],
+        "vy": [-20.0, 20.0],
+    },
+}
 
 HIGHWAY_RENDER = RenderSpec(scaling=1.25, centering=(0.25, 0.5))
 ROUNDABOUT_RENDER = RenderSpec(scaling=1.0, centering=(0.5, 0.6))
@@ -198,6 +235,31 @@ def get_task(task: str) -> TaskSpec:
     return TASKS[task]
 
 
+def kinematics_observation_config(task: TaskSpec | str) -> dict[str, Any]:
+    """highway-env's ``observation`` config of the kinematics mode for ``task``.
+
+    A ``Kinematics`` observation of :data:`KINEMATICS_VEHICLES` rows (the ego first, then the
+    nearest vehicles sorted by distance, ahead and behind: the frames show 13 m behind the ego
+    too, and rear-end hits count as crashes) of :data:`KINEMATICS_FEATURES`; the other
+    vehicles relative to the ego (``absolute=False``), the ego's own row absolute (highway-env's
+    convention: its y is its lane, its x saturates); normalised to [-1, 1] and clipped with
+    fixed per-road ranges (module comment at ``_KINEMATICS_RANGES``).
+    """
+    task_spec = get_task(task) if isinstance(task, str) else task
+    ranges = _KINEMATICS_RANGES.get(task_spec.env_id, _KINEMATICS_RANGES["straight"])
+    return {
+        "type": "Kinematics",
+        "vehicles_count": KINEMATICS_VEHICLES,
+        "features": list(KINEMATICS_FEATURES),
+        "features_range": {k: list(v) for k, v in ranges.items()},
+        "absolute": False,
+        "order": "sorted",
+        "normalize": True,
+        "clip": True,
+        "see_behind": True,
+    }
+
+
 GYMNASIUM_NAMESPACE = "hanoiworld"
 """Namespace of the registered gymnasium ids: ``hanoiworld/<task>``."""
 
@@ -245,9 +307,13 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         task: the task, or its name in :data:`TASKS`.
         reward: "paper" or "env": which reward ``step`` returns.
         reward_params: the paper reward's parameters (None: the task's).
-        render: draw real frames (False: all-zero frames, same dynamics, cheaper).
+        render: draw real frames (False: all-zero frames, same dynamics, cheaper). With
+            ``obs="kinematics"`` the frame goes to ``info["frame"]`` (False: no such key).
         render_mode: None, or "rgb_array": ``render()`` returns the current frame
             ``uint8 [64, 64, 3]``, real even when ``render=False``.
+        obs: "frames" (observations are the frames) or "kinematics" (the wrapped env's
+            Kinematics observation, flattened to float32 ``[rows * features]``; the env must
+            be configured with it, as :func:`create_driving_env` does).
     """
 
     def __init__(
@@ -259,6 +325,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         reward_params: reward_lib.RewardParams | None = None,
         render: bool = True,
         render_mode: str | None = None,
+        obs: str = "frames",
     ) -> None:
         # Recorded first, so that ``spec`` can re-create this wrapper (gymnasium's convention).
         gymnasium.utils.RecordConstructorArgs.__init__(
@@ -268,6 +335,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             reward_params=reward_params,
             render=render,
             render_mode=render_mode,
+            obs=obs,
         )
         gymnasium.Wrapper.__init__(self, env)
         task_spec = get_task(task) if isinstance(task, str) else task
@@ -277,6 +345,9 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; valid: None, {_valid(RENDER_MODES)}"
             )
+        if obs not in OBS_MODES:
+            raise ValueError(f"unknown obs mode {obs!r}; valid modes: {_valid(OBS_MODES)}")
+        self.obs_mode = obs
         self.task = task_spec
         self.reward_mode = reward
         self.reward_params = reward_params if reward_params is not None else task_spec.reward_params
@@ -295,9 +366,15 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         # Set by create_driving_env: the env spec's entry point builds this wrapper, so it is
         # not one of the spec's additional wrappers.
         self._built_by_entry_point = False
-        self.observation_space = gymnasium.spaces.Box(
-            0, 255, task_spec.render.shape, dtype=np.uint8
-        )
+        if obs == "kinematics":
+            # highway-env's own space is an unbounded Box [rows, features]; normalize + clip
+            # keep every feature in [-1, 1] (presence is 0/1, cos_h and sin_h are bounded).
+            width = int(np.prod(env.observation_space.shape))
+            self.observation_space = gymnasium.spaces.Box(-1.0, 1.0, (width,), dtype=np.float32)
+        else:
+            self.observation_space = gymnasium.spaces.Box(
+                0, 255, task_spec.render.shape, dtype=np.uint8
+            )
         self.action_space = env.action_space
 
     @property
@@ -315,6 +392,15 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     def _frame(self) -> np.ndarray:
         return self._renderer.render() if self.render_frames else self._renderer.blank()
 
+    def _observe(self, env_obs: Any, info: dict[str, Any]) -> np.ndarray:
+        """The observation of this step; in kinematics mode the frame (if drawn) goes to
+        ``info["frame"]``, so videos of a state-observation agent still show the road."""
+        if self.obs_mode == "frames":
+            return self._frame()
+        if self.render_frames:
+            info["frame"] = self._renderer.render()
+        return np.asarray(env_obs, np.float32).reshape(self.observation_space.shape)
+
     def _ego_info(self) -> dict[str, Any]:
         scene = self._scene
         ego = self.env.unwrapped.vehicle
@@ -331,7 +417,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Resets the task; the same seed gives the same scenario (and frame)."""
-        _, _ = self.env.reset(seed=seed, options=options)
+        env_obs, _ = self.env.reset(seed=seed, options=options)
         self._scene = reward_lib.scene_from_env(self.env.unwrapped)
         self._last_reward_args = None
         self._episode_over = False
@@ -344,7 +430,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             reward_terms=dict.fromkeys(reward_lib.TERM_NAMES, 0.0),
             success=False,
         )
-        return self._frame(), info
+        return self._observe(env_obs, info), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """One policy step (0.2 s)."""
@@ -359,7 +445,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         # simulator does not move between calls.
         scene_before = self._scene
 
-        _, reward_env, terminated, truncated, _ = self.env.step(action)
+        env_obs, reward_env, terminated, truncated, _ = self.env.step(action)
 
         ego = base.vehicle
         scene = self._scene = reward_lib.scene_from_env(base)
@@ -396,7 +482,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             "success": last_step and not crashed,
         }
         reward = reward_paper if self.reward_mode == "paper" else float(reward_env)
-        return self._frame(), reward, bool(terminated), bool(truncated), info
+        return self._observe(env_obs, info), reward, bool(terminated), bool(truncated), info
 
     def finish_episode(self, reward: float, info: dict[str, Any]) -> tuple[float, dict[str, Any]]:
         """Makes the last step's reward and info those of a last step.
@@ -478,6 +564,7 @@ def create_driving_env(
     render: bool = True,
     reward_params: reward_lib.RewardParams | None = None,
     render_mode: str | None = None,
+    obs: str = "frames",
     **env_overrides: Any,
 ) -> DrivingEnv:
     """The registered ids' entry point: ``DrivingEnv(highway-env)``, no time limit.
@@ -486,10 +573,12 @@ def create_driving_env(
     :func:`make_env` rather than this. Arguments as :func:`make_env`'s.
 
     Raises:
-        ValueError: unknown task, reward mode, action mode, render mode or config key;
-            continuous actions on a task without them.
+        ValueError: unknown task, reward mode, action mode, obs mode, render mode or config
+            key; continuous actions on a task without them.
     """
     task_spec = get_task(task)
+    if obs not in OBS_MODES:
+        raise ValueError(f"unknown obs mode {obs!r}; valid modes: {_valid(OBS_MODES)}")
     if reward not in REWARD_MODES:
         raise ValueError(f"unknown reward mode {reward!r}; valid modes: {_valid(REWARD_MODES)}")
     if action not in ACTION_MODES:
@@ -505,8 +594,9 @@ def create_driving_env(
     reserved = sorted(k for k in env_overrides if k in _RESERVED_KEYS)
     if reserved:
         raise ValueError(
-            f"config keys {reserved} are set by make_env (frames are the observation; choose "
-            f"the action type with action='discrete' or 'continuous')"
+            f"config keys {reserved} are set by make_env (choose the observation with "
+            f"obs='frames' or 'kinematics', the action type with action='discrete' or "
+            f"'continuous')"
         )
     unknown = sorted(k for k in env_overrides if k not in defaults)
     if unknown:
@@ -517,7 +607,13 @@ def create_driving_env(
 
     config: dict[str, Any] = dict(task_spec.env_config)
     config["policy_frequency"] = task_spec.policy_frequency
-    config["observation"] = dict(_CHEAP_OBSERVATION)
+    # Frames are drawn by our renderer, so highway-env's observation is unused (and made free);
+    # the kinematics mode reads highway-env's Kinematics observation instead.
+    config["observation"] = (
+        kinematics_observation_config(task_spec)
+        if obs == "kinematics"
+        else dict(_CHEAP_OBSERVATION)
+    )
     if action == "continuous":
         # Replaces the whole action dict, which is fine on the highway tasks (their default is a
         # bare DiscreteMetaAction); roundabout's target_speeds are kept since it stays discrete.
@@ -537,6 +633,7 @@ def create_driving_env(
         reward_params=reward_params,
         render=render,
         render_mode=render_mode,
+        obs=obs,
     )
     env._built_by_entry_point = True
     return env
@@ -565,8 +662,8 @@ def register_envs() -> None:
 
     Runs when :mod:`hanoiworld_jax.envs` is imported; idempotent (an id already registered
     with the same spec is left alone). The ids' kwargs are :func:`make_env`'s (``reward``,
-    ``action``, ``render``, ``reward_params``, ``render_mode`` and highway-env config keys);
-    ``gymnasium.make``'s ``max_episode_steps`` replaces the task's step limit.
+    ``action``, ``render``, ``reward_params``, ``render_mode``, ``obs`` and highway-env config
+    keys); ``gymnasium.make``'s ``max_episode_steps`` replaces the task's step limit.
     """
     registry = gymnasium.envs.registration.registry
     for task in TASKS.values():
@@ -591,6 +688,7 @@ def make_env(
     reward_params: reward_lib.RewardParams | None = None,
     max_episode_steps: int | None = None,
     render_mode: str | None = None,
+    obs: str = "frames",
     **env_overrides: Any,
 ) -> gymnasium.Env:
     """Builds one of :data:`TASKS` as a gymnasium environment.
@@ -608,15 +706,18 @@ def make_env(
         reward_params: overrides the task's Table 1 column.
         max_episode_steps: overrides the task's TimeLimit (policy steps).
         render_mode: None or "rgb_array" (``render()`` returns the current frame).
+        obs: "frames" (uint8 [64, 64, 3]) or "kinematics" (highway-env's Kinematics
+            observation, float32 [42] in [-1, 1]: :func:`kinematics_observation_config`; with
+            ``render=True`` the frame is in ``info["frame"]``).
         **env_overrides: highway-env config keys of the task's env id, e.g. ``vehicles_count=10``.
 
     Returns:
         ``EpisodeEnd(TimeLimit(OrderEnforcing(DrivingEnv)))``: observations uint8
-        [64, 64, 3] (H, W, C).
+        [64, 64, 3] (H, W, C), or float32 [42] with ``obs="kinematics"``.
 
     Raises:
-        ValueError: unknown task, reward mode, action mode or config key; continuous actions on
-            a task without them; a bad max_episode_steps.
+        ValueError: unknown task, reward mode, action mode, obs mode or config key;
+            continuous actions on a task without them; a bad max_episode_steps.
     """
     get_task(task)
     if max_episode_steps is not None and (
@@ -633,5 +734,6 @@ def make_env(
         render=render,
         reward_params=reward_params,
         render_mode=render_mode,
+        obs=obs,
         **env_overrides,
     )
