@@ -47,7 +47,8 @@ def evaluate(cfg: EvalConfig) -> int:
 
         def on_episode(_: int, record: Any) -> None:
             bar.update(1)
-            bar.set_postfix(ret=f"{record.reward:.2f}", crash=int(record.crashed))
+            crash = "n/a" if record.crashed is None else int(record.crashed)  # env without it
+            bar.set_postfix(ret=f"{record.reward:.2f}", crash=crash)
 
         try:
             summary = run_evaluation(cfg, progress=on_episode)

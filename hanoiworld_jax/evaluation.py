@@ -11,6 +11,13 @@ std over episodes of the episode reward and of the collision indicator (the pape
 A policy is anything with ``reset(seed)`` and ``act(obs, env)`` (see
 :func:`hanoiworld_jax.envs.scripted.make_scripted_policy`); learned agents are wrapped to the same
 protocol.
+
+Any ``--task`` works (:func:`hanoiworld_jax.envs.resolve_task`: a gymnasium id or
+``module:callable``, not only a driving task). A task that is not a driving task has only the
+``random`` policy (uniform over its action space) and may lack the driving fields of ``info``: a
+field its ``info`` does not have on every step (``crashed``, ``reward_paper``, ``speed``, ...) is
+None in the records and the summary and ``n/a`` in the table; ``reward`` is then the sum of the
+rewards ``step`` returned.
 """
 
 from __future__ import annotations
@@ -48,20 +55,22 @@ class EpisodeRecord:
     index: int
     seed: int
     reward: float
-    """Undiscounted return under the reward mode the evaluation was run with."""
-    reward_paper: float
-    """Undiscounted return under the paper's shaped reward."""
-    reward_env: float
-    """Undiscounted return under highway-env's own reward."""
+    """Undiscounted return under the reward mode the evaluation was run with (an external
+    task's: the sum of the rewards ``step`` returned)."""
+    reward_paper: float | None
+    """Undiscounted return under the paper's shaped reward (None: not in the env's info)."""
+    reward_env: float | None
+    """Undiscounted return under highway-env's own reward (None: not in the env's info)."""
     length: int
-    crashed: bool
-    offroad: bool
-    """The ego was off the road on the last step."""
-    mean_speed: float
-    progress: float
+    crashed: bool | None
+    """The last step's ``info["crashed"]`` (None: the env does not report crashes)."""
+    offroad: bool | None
+    """The ego was off the road on the last step (None: not in the env's info)."""
+    mean_speed: float | None
+    progress: float | None
     """Metres travelled along the route."""
-    success: bool
-    """The episode ended without a crash."""
+    success: bool | None
+    """The episode ended without a crash (``info["success"]`` where the env reports it)."""
     truncated: bool
     """The episode was cut by the time limit (not by a crash or the task's own end)."""
 
@@ -71,9 +80,11 @@ class EvalConfig:
     """Evaluate a policy for N episodes on fixed seeds and write the paper's two tables."""
 
     task: str = "merge"
-    """Task name: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast."""
+    """Task name: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast; or a
+    gymnasium id / package.module:callable with 64x64x3 uint8 frames (e.g. hanoiworld/bandit)."""
     policy: str = "slower"
-    """Scripted policy (random, idle, slower, safe; circle for continuous highway)."""
+    """Scripted policy (random, idle, slower, safe; circle for continuous highway; only random
+    on a task that is not a driving task)."""
     episodes: int = 100
     """Number of episodes; episode i is reset with seed `seed + i`."""
     seed: int = 0
@@ -109,8 +120,11 @@ class EvalConfig:
     def out_dir(self) -> Path:
         if self.out is not None:
             return Path(self.out)
+        from hanoiworld_jax.envs import resolve_task
+
         name = "agent" if self.run_dir is not None else self.policy
-        return Path("runs") / "eval" / f"{self.task}_{name}_seed{self.seed}"
+        task = resolve_task(self.task).safe_name  # gymnasium ids hold "/" and ":"
+        return Path("runs") / "eval" / f"{task}_{name}_seed{self.seed}"
 
 
 def run_episode(
@@ -126,35 +140,44 @@ def run_episode(
     obs, info = env.reset(seed=seed)
     policy.reset(seed)
     if frames is not None:
-        frames.append(np.asarray(obs))
-    totals = {"paper": 0.0, "env": 0.0}
+        # A state-observation env (obs="kinematics") puts its frame in info; others return it.
+        frames.append(np.asarray(info.get("frame", obs)))
+    # Sums of the numeric info fields over the steps; a field is kept only if every step's
+    # info has it (the driving tasks' always do; another env's may have none of them).
+    summed = {"reward_paper": 0.0, "reward_env": 0.0, "progress": 0.0}
+    present = {*summed, "speed"}
+    step_return = 0.0
     speeds: list[float] = []
-    progress = 0.0
     length = 0
     terminated = truncated = False
     while not (terminated or truncated):
         action = policy.act(obs, env)
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(action)
         length += 1
-        totals["paper"] += float(info["reward_paper"])
-        totals["env"] += float(info["reward_env"])
-        speeds.append(float(info["speed"]))
-        progress += float(info["progress"])
+        step_return += float(reward)
+        present &= set(info)
+        for key in summed.keys() & present:
+            summed[key] += float(info[key])
+        if "speed" in present:
+            speeds.append(float(info["speed"]))
         if frames is not None:
-            frames.append(np.asarray(obs))
-    crashed = bool(info["crashed"])
+            frames.append(np.asarray(info.get("frame", obs)))
+    totals = {k: (v if k in present else None) for k, v in summed.items()}
+    crashed = bool(info["crashed"]) if "crashed" in info else None
+    success = info.get("success", None if crashed is None else not crashed)
+    returned = totals.get(f"reward_{reward_mode}")
     return EpisodeRecord(
         index=index,
         seed=seed,
-        reward=totals[reward_mode],
-        reward_paper=totals["paper"],
-        reward_env=totals["env"],
+        reward=returned if returned is not None else step_return,
+        reward_paper=totals["reward_paper"],
+        reward_env=totals["reward_env"],
         length=length,
         crashed=crashed,
-        offroad=bool(info["offroad"]),
-        mean_speed=float(np.mean(speeds)) if speeds else 0.0,
-        progress=progress,
-        success=bool(info.get("success", not crashed)),
+        offroad=bool(info["offroad"]) if "offroad" in info else None,
+        mean_speed=(float(np.mean(speeds)) if speeds else 0.0) if "speed" in present else None,
+        progress=totals["progress"],
+        success=None if success is None else bool(success),
         truncated=bool(truncated and not terminated),
     )
 
@@ -166,7 +189,8 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
-    """Mean ± std over episodes of each numeric field of the records."""
+    """Mean ± std over episodes of each numeric field of the records; None for a field some
+    record lacks (an env whose info has no ``crashed``: no collision rate)."""
     if not records:
         raise ValueError("summarize needs at least one episode record")
     summary: dict[str, Any] = {"episodes": len(records), "seeds": [r.seed for r in records]}
@@ -174,26 +198,33 @@ def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
         "reward": [r.reward for r in records],
         "reward_paper": [r.reward_paper for r in records],
         "reward_env": [r.reward_env for r in records],
-        "collision_rate": [float(r.crashed) for r in records],
-        "offroad_rate": [float(r.offroad) for r in records],
-        "success_rate": [float(r.success) for r in records],
-        "length": [float(r.length) for r in records],
+        "collision_rate": [r.crashed for r in records],
+        "offroad_rate": [r.offroad for r in records],
+        "success_rate": [r.success for r in records],
+        "length": [r.length for r in records],
         "mean_speed": [r.mean_speed for r in records],
         "progress": [r.progress for r in records],
     }
     for name, values in fields.items():
-        mean, std = _mean_std(values)
+        if any(v is None for v in values):
+            summary[name] = None
+            continue
+        mean, std = _mean_std([float(v) for v in values])
         summary[name] = {"mean": mean, "std": std}
     return summary
 
 
-def format_pm(stat: dict[str, float], digits: int = 3) -> str:
-    """``{"mean": m, "std": s}`` as ``"m ± s"``."""
+def format_pm(stat: dict[str, float] | None, digits: int = 3) -> str:
+    """``{"mean": m, "std": s}`` as ``"m ± s"``; None (a field the env does not report) as
+    ``"n/a"``."""
+    if stat is None:
+        return "n/a"
     return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
 SUMMARY_COLUMNS = (
     ("collision_rate", "collision rate", 3),
+    ("reward", "return", 2),
     ("reward_paper", "reward (paper)", 2),
     ("reward_env", "reward (env)", 2),
     ("success_rate", "success", 2),
@@ -207,7 +238,7 @@ def markdown_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
     header = "| task | policy | episodes | " + " | ".join(c[1] for c in SUMMARY_COLUMNS) + " |"
     lines = [header, "|" + "---|" * (3 + len(SUMMARY_COLUMNS))]
     for task, policy, summary in rows:
-        cells = [format_pm(summary[key], digits) for key, _, digits in SUMMARY_COLUMNS]
+        cells = [format_pm(summary.get(key), digits) for key, _, digits in SUMMARY_COLUMNS]
         lines.append(f"| {task} | {policy} | {summary['episodes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -252,13 +283,34 @@ def run_evaluation(
         policy_name: the name written into the tables (default ``cfg.policy``).
         needs_frames: the policy reads the rendered frames (learned agents do).
         progress: called after each episode with ``(index, record)``.
-        env_factory: builds the env as ``make_env`` does (tests pass a fake).
+        env_factory: builds the env as ``make_task_env`` does (tests pass a fake); default: any
+            ``--task`` (:func:`hanoiworld_jax.envs.make_task_env`).
 
     Returns:
         The summary dict (also written to ``out_dir/summary.json``).
+
+    Raises:
+        ValueError: an unknown task, options the task refuses, or a scripted policy other than
+            ``random`` on a task that is not a driving task.
     """
+    scripted = True
     if env_factory is None:
-        from hanoiworld_jax.envs import make_env as env_factory
+        from hanoiworld_jax.envs import make_task_env as env_factory
+        from hanoiworld_jax.envs import resolve_task
+
+        ref = resolve_task(cfg.task)
+        ref.check_options(reward=cfg.reward, action=cfg.action)
+        scripted = ref.scripted
+    if policy is None and not scripted:
+        from hanoiworld_jax.envs.external import SpaceRandomPolicy
+
+        if cfg.policy != "random":
+            raise ValueError(
+                f"scripted policy {cfg.policy!r} drives the driving tasks only; task "
+                f"{cfg.task!r} has the policy 'random' (uniform over its action space), or "
+                "evaluate a trained agent with --run-dir"
+            )
+        policy = SpaceRandomPolicy(cfg.seed)
     if policy is None:
         from hanoiworld_jax.envs.scripted import make_scripted_policy
 

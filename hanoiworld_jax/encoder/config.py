@@ -201,7 +201,10 @@ class PretrainConfig:
     and spatial predictor against an EMA teacher, write the bundle, curves and a linear probe."""
 
     task: str = "highway-fast"
-    """Task whose frames train the encoder (a key of hanoiworld_jax.envs.TASKS)."""
+    """Task whose frames train the encoder: a key of hanoiworld_jax.envs.TASKS, or any --task
+    `hanoiworld train` takes (a gymnasium id, package.module:callable), whose frames are then
+    collected with a uniformly random policy (it has no scripted ones) and carry no probe
+    labels."""
     frames: int = 4000
     """Frames to collect with scripted policies (ignored when `frame_dir` is given)."""
     frame_dir: Path | None = None

@@ -174,8 +174,13 @@ def collect_frames(
     ``max_episode_frames`` frames, which keeps the set diverse (many short drives rather than
     a few long ones).
 
+    A task without scripted policies (any gymnasium task that is not a driving task, see
+    :func:`hanoiworld_jax.envs.resolve_task`) is driven by a uniformly random policy over its
+    own action space instead (``policies`` is ignored) and its frames carry no probe labels
+    (there is no simulator to read them from; the probe is then skipped).
+
     Args:
-        task: a key of ``hanoiworld_jax.envs.TASKS``.
+        task: a key of ``hanoiworld_jax.envs.TASKS``, or another ``--task``.
         num_frames: N, frames to record (including each episode's reset frame).
         policies: scripted policy names (``hanoiworld_jax.envs.scripted``).
         seed: root seed.
@@ -183,12 +188,13 @@ def collect_frames(
         progress: show a tqdm bar.
 
     Returns:
-        A :class:`FrameSet` of exactly ``num_frames`` frames with labels.
+        A :class:`FrameSet` of exactly ``num_frames`` frames, with labels on driving tasks.
     """
     # Host-only imports: gymnasium/highway-env must not load with the device modules.
     from tqdm.auto import tqdm
 
-    from hanoiworld_jax.envs import make_env, make_scripted_policy
+    from hanoiworld_jax.envs import make_scripted_policy, resolve_task
+    from hanoiworld_jax.envs.external import SpaceRandomPolicy
 
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
@@ -196,11 +202,18 @@ def collect_frames(
         raise ValueError(f"max_episode_frames must be >= 1, got {max_episode_frames}")
     if not policies:
         raise ValueError("policies must name at least one scripted policy")
-    built = {name: make_scripted_policy(name, seed=seed) for name in policies}
-    env = make_env(task, render=True)
+    ref = resolve_task(task)
+    if ref.scripted:
+        built = {name: make_scripted_policy(name, seed=seed) for name in policies}
+    else:
+        policies = ("random",)
+        built = {"random": SpaceRandomPolicy(seed)}
+    env = ref.make(action="discrete" if ref.discrete else "continuous", render=True)
     frames = np.zeros((num_frames, 64, 64, 3), np.uint8)
     episode = np.zeros(num_frames, np.int32)
     labels = {k: np.zeros(num_frames, np.int32 if k == "lane" else np.float32) for k in LABEL_KEYS}
+    if not ref.scripted:
+        labels = {}
     bar = tqdm(total=num_frames, desc=f"frames ({task})", disable=not progress, unit="frame")
     count, episode_id = 0, 0
     try:
@@ -216,8 +229,9 @@ def collect_frames(
                     raise ValueError(f"{task} gives frames {obs.shape}, expected (64, 64, 3)")
                 frames[count] = obs
                 episode[count] = episode_id
-                for key, value in simulator_labels(env).items():
-                    labels[key][count] = value
+                if labels:
+                    for key, value in simulator_labels(env).items():
+                        labels[key][count] = value
                 count += 1
                 bar.update(1)
 

@@ -2,8 +2,11 @@
 
 Importing this package sets ``SDL_VIDEODRIVER=offscreen`` (before pygame is imported) so that
 highway-env can draw frames headless (see :mod:`hanoiworld_jax.envs.render`), and registers the
-gymnasium ids ``hanoiworld/<task>`` (see :mod:`hanoiworld_jax.envs.tasks`), so that
-``gymnasium.make("hanoiworld_jax.envs:hanoiworld/highway-fast")`` works without an import.
+gymnasium ids ``hanoiworld/<task>`` (see :mod:`hanoiworld_jax.envs.tasks`) and the known-answer
+toy tasks ``hanoiworld/bandit`` and ``hanoiworld/delayed`` (:mod:`hanoiworld_jax.envs.toy`), so
+that ``gymnasium.make("hanoiworld_jax.envs:hanoiworld/highway-fast")`` works without an import.
+:func:`resolve_task` (:mod:`hanoiworld_jax.envs.external`) turns a ``--task`` (a driving task, a
+gymnasium id or ``package.module:callable``) into a checked :class:`TaskRef`.
 """
 
 from hanoiworld_jax.envs.render import ensure_offscreen_video
@@ -35,8 +38,21 @@ from hanoiworld_jax.envs.tasks import (  # noqa: E402
     make_env,
     register_envs,
 )
+from hanoiworld_jax.envs.toy import (  # noqa: E402
+    TOY_TASKS,
+    ContextualBandit,
+    DelayedConsequence,
+    register_toy_envs,
+)
 
 register_envs()
+register_toy_envs()
+
+from hanoiworld_jax.envs.external import (  # noqa: E402
+    TaskRef,
+    make_task_env,
+    resolve_task,
+)
 
 __all__ = [
     "ACTION_NAMES",
@@ -46,18 +62,25 @@ __all__ = [
     "SCRIPTED_POLICIES",
     "TASKS",
     "TERM_NAMES",
+    "TOY_TASKS",
+    "ContextualBandit",
+    "DelayedConsequence",
     "DrivingEnv",
     "EpisodeEnd",
     "FrameRenderer",
     "RenderSpec",
     "RewardParams",
     "ScriptedPolicy",
+    "TaskRef",
     "TaskSpec",
     "ensure_offscreen_video",
     "get_task",
     "gymnasium_id",
     "make_env",
     "make_scripted_policy",
+    "make_task_env",
     "paper_reward",
     "register_envs",
+    "register_toy_envs",
+    "resolve_task",
 ]
