@@ -206,9 +206,13 @@ PRESETS: dict[str, AgentConfig] = {
     # 1.5 s per update on the 2-core CPU while it was shared (load 8; the 2048^2 matmul ran at
     # 49 of its idle 148 GFLOP/s); idle, that scales to about 0.5 s, i.e. 1-2 thousand updates
     # in 10-15 minutes. Re-measure with the benchmark before relying on it.
+    # Actor and critic at 3e-4, not the paper's 3e-5: at 3e-5 the quick actor (2 x 128) needs
+    # ~1700 updates to learn a one-step bandit with a reward gap of 1 (174 at 3e-4;
+    # tests/agents/test_actor_critic_learns.py), and the quick budget's 875 updates left its
+    # entropy at 1.607 of ln 5 = 1.609 on highway-fast (README, "Deviations from the paper").
     "quick": AgentConfig(
         world_model=WorldModelConfig(deter=256, hidden=128, stoch=16, classes=16, units=128),
-        actor_critic=ActorCriticConfig(units=128),
+        actor_critic=ActorCriticConfig(units=128, actor_lr=3e-4, critic_lr=3e-4),
         batch_size=16,
         seq_len=32,
     ),

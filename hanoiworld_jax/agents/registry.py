@@ -14,7 +14,9 @@ from typing import Any
 
 def agent_module(agent: Any) -> ModuleType:
     """The module of ``agent``: :mod:`~hanoiworld_jax.agents.vqvae` for a ``VQAgent``, else
-    :mod:`~hanoiworld_jax.agents.world_model_agent` (HanoiWorld and DreamerV3)."""
+    :mod:`~hanoiworld_jax.agents.world_model_agent` (HanoiWorld, DreamerV3 and the kinematics
+    control of :mod:`~hanoiworld_jax.agents.kinematics`: all ``WorldModelAgent``s that differ
+    only in their observation model)."""
     from hanoiworld_jax.agents import vqvae, world_model_agent
 
     return vqvae if isinstance(agent, vqvae.VQAgent) else world_model_agent

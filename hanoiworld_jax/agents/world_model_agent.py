@@ -11,6 +11,10 @@ Public functions:
 - :func:`make_train_step` -> jitted ``(state, batch, key) -> (state, metrics)``: a world-model
   update (eq:L_pred, eq:L_dyn, eq:L_rep), then an actor-critic update (alg:actor_critic) in
   imagination from every stop-gradient posterior state of the batch.
+- :func:`imagine` -> :class:`Imagination` (an H-step rollout of the world model under the
+  actor) and :func:`actor_critic_update` (one actor and critic update on a rollout): the two
+  halves of the train step's actor-critic part, separately callable (e.g. on a hand-built
+  world, ``tests/agents/test_actor_critic_learns.py``).
 - :func:`make_act_fn` -> jitted ``(params, carry, obs, is_first, key, explore) ->
   (carry, action)`` for the collector; :func:`initial_carry` makes its first carry.
 
@@ -375,30 +379,93 @@ def _imagine(
     return RSSM.features(states), samples
 
 
-def _actor_critic_update(
+class Imagination(flax.struct.PyTreeNode):
+    """An imagined rollout: what :func:`actor_critic_update` learns from (time-major).
+
+    :func:`imagine` makes it from a world model; a test can build one from any frozen world
+    (the update treats every field as a constant).
+
+    Attributes:
+        feat: [H+1, N, F] features f_0 .. f_H (f_0: the start state).
+        action: [H, N] int32 (discrete) or [H, N, A] float32 (continuous): a_t, sampled from
+            the actor at f_t (the sample of :func:`heads.policy_sample`, whose log-probability
+            is the REINFORCE term).
+        reward: [H, N] r_{t+1}, the reward predicted for the state after a_t.
+        cont: [H, N] c_{t+1}, that state's predicted continue probability.
+        start_cont: [N] 1 for a start that continues, 0 for a terminal start (its whole row
+            then gets weight 0).
+    """
+
+    feat: Array
+    action: Array
+    reward: Array
+    cont: Array
+    start_cont: Array
+
+
+def imagine(
     agent: WorldModelAgent,
-    state: TrainState,
     world_model: Params,
-    post_states: dict[str, Array],
-    is_terminal: Array,
+    actor: Params,
+    start: dict[str, Array],
+    start_cont: Array,
     key: Array,
-) -> tuple[Params, Params, Params, Array, Metrics]:
-    """One actor and critic update from the stop-gradient posteriors (alg:actor_critic)."""
-    ac, spec = agent.cfg.actor_critic, agent.action_spec
+) -> Imagination:
+    """Roll the world model H steps from ``start`` under the actor, without gradients.
+
+    Args:
+        agent: the networks.
+        world_model: ``params["world_model"]`` (frozen here: its gradient is stopped).
+        actor: ``params["actor"]``, which samples a_t at every imagined f_t.
+        start: start states ``{"deter": [N, D], "stoch": [N, S, K]}``.
+        start_cont: [N] 1 - is_terminal of the starts.
+        key: PRNG key of the action samples and latent noise.
+
+    Returns:
+        The :class:`Imagination`, with the reward and continue heads evaluated on f_1 .. f_H.
+    """
     bins = agent.bins
     # The actor-critic never trains the world model: its inputs are constants here.
     world_model = jax.lax.stop_gradient(world_model)
-    start = jax.tree.map(
-        lambda x: jax.lax.stop_gradient(x).reshape((-1,) + x.shape[2:]), post_states
-    )
-    feat, samples = _imagine(agent, world_model, state.params["actor"], start, key)
+    start = jax.tree.map(jax.lax.stop_gradient, start)
+    feat, samples = _imagine(agent, world_model, actor, start, key)
     feat = jax.lax.stop_gradient(feat)
     samples = jax.lax.stop_gradient(samples)
     # Heads on every imagined state at once: index t of reward/cont is r_{t+1}, c_{t+1}.
     reward = dists.twohot_mean(agent.reward_head.apply(world_model["reward"], feat[1:]), bins)
     cont = jax.nn.sigmoid(agent.cont_head.apply(world_model["cont"], feat[1:]))
+    return Imagination(feat=feat, action=samples, reward=reward, cont=cont, start_cont=start_cont)
+
+
+def actor_critic_update(
+    agent: WorldModelAgent, state: TrainState, imagination: Imagination
+) -> tuple[TrainState, Metrics]:
+    """One actor and one critic update on an imagined rollout (alg:actor_critic).
+
+    Exactly the actor-critic half of the train step: lambda-returns from the critic, the
+    return-scale EMA, REINFORCE with the entropy bonus, the two-hot critic and slow-critic
+    losses (plus the agent's user terms), Adam with clipping, the slow-critic EMA.
+
+    Args:
+        agent: the networks.
+        state: reads ``params["actor"]``, ``params["critic"]``, their ``opt_state``,
+            ``slow_critic`` and ``return_scale`` (nothing else; ``params["world_model"]`` may be
+            absent).
+        imagination: the rollout (constants), e.g. from :func:`imagine`.
+
+    Returns:
+        (``state`` with new actor, critic, their optimiser states, slow critic and return
+        scale; ``step`` unchanged), metrics ``loss/*``, ``actor/entropy``, ``grad_norm/actor``,
+        ``grad_norm/critic``, ``return/*``, ``value/mean``, ``imagine/*``.
+    """
+    ac, spec = agent.cfg.actor_critic, agent.action_spec
+    bins = agent.bins
+    feat = jax.lax.stop_gradient(imagination.feat)
+    samples = jax.lax.stop_gradient(imagination.action)
+    reward = jax.lax.stop_gradient(imagination.reward)
+    cont = jax.lax.stop_gradient(imagination.cont)
     # Start states that are terminal get weight 0; later steps the cumulative continue.
-    start_cont = 1.0 - is_terminal.reshape(-1).astype(jnp.float32)
+    start_cont = jax.lax.stop_gradient(imagination.start_cont)
     weight = start_cont[None] * jnp.concatenate(
         [jnp.ones_like(cont[:1]), jnp.cumprod(cont[:-1], axis=0)], axis=0
     )
@@ -490,7 +557,39 @@ def _actor_critic_update(
     slow_critic = jax.tree.map(
         lambda slow, fast: (1.0 - rate) * slow + rate * fast, state.slow_critic, new["critic"][0]
     )
-    return new["actor"], new["critic"], slow_critic, return_scale, metrics
+    new_state = state.replace(
+        params={**state.params, "actor": new["actor"][0], "critic": new["critic"][0]},
+        opt_state={**state.opt_state, "actor": new["actor"][1], "critic": new["critic"][1]},
+        slow_critic=slow_critic,
+        return_scale=return_scale,
+    )
+    return new_state, metrics
+
+
+def _actor_critic_update(
+    agent: WorldModelAgent,
+    state: TrainState,
+    world_model: Params,
+    post_states: dict[str, Array],
+    is_terminal: Array,
+    key: Array,
+) -> tuple[tuple[Params, Params], tuple[Params, Params], Params, Array, Metrics]:
+    """:func:`imagine` from the [B, T] posteriors, then :func:`actor_critic_update`.
+
+    Returns:
+        ((actor, its opt state), (critic, its opt state), slow critic, return scale, metrics).
+    """
+    start = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), post_states)
+    start_cont = 1.0 - is_terminal.reshape(-1).astype(jnp.float32)
+    imagination = imagine(agent, world_model, state.params["actor"], start, start_cont, key)
+    new, metrics = actor_critic_update(agent, state, imagination)
+    return (
+        (new.params["actor"], new.opt_state["actor"]),
+        (new.params["critic"], new.opt_state["critic"]),
+        new.slow_critic,
+        new.return_scale,
+        metrics,
+    )
 
 
 def _train_step(
