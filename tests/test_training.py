@@ -5,9 +5,13 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
+from hanoiworld_jax.agents.config import AgentConfig, WorldModelConfig
+from hanoiworld_jax.config_overrides import overrides_class
 from hanoiworld_jax.encoder import PRESETS, pretrain_encoder
+from hanoiworld_jax.envs import ACTION_NAMES
 from hanoiworld_jax.evaluation import EvalConfig
 from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.replay import TransitionQueue
@@ -79,16 +83,40 @@ def test_train__refuses_to_overwrite_a_run_without_resume(tmp_path, bundle):
         train(debug_config(run_dir, bundle, env_steps=30))
 
 
-def test_train__resume_continues_counters_and_replay(tmp_path, bundle):
+def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     run_dir = tmp_path / "run"
-    train(debug_config(run_dir, bundle, env_steps=40))
+    curve = dict(eval_every=10, curve_episodes=1)
+    train(debug_config(run_dir, bundle, env_steps=40, **curve))
     first = json.loads((run_dir / "timings.json").read_text())
-    train(debug_config(run_dir, bundle, env_steps=60, resume=True))
+    capsys.readouterr()
+    train(debug_config(run_dir, bundle, env_steps=60, resume=True, **curve))
+    assert "at update 10, env step 40" in capsys.readouterr().err
     second = json.loads((run_dir / "timings.json").read_text())
     assert first["updates"] == 10 and second["updates"] == 20
     assert second["env_steps"] == 60
     steps = [r["step"] for r in read_metrics(run_dir / "metrics.jsonl", kind="train")]
     assert steps == list(range(1, 21))  # no update lost or repeated
+    # The learning curve: one evaluation every 10 updates, across the resume, on fixed seeds.
+    evals = read_metrics(run_dir / "metrics.jsonl", kind="eval")
+    assert [r["updates"] for r in evals] == [10, 20]
+    assert [r["step"] for r in evals] == [40, 60]
+    for r in evals:
+        assert r["collision_rate"] in (0.0, 1.0) and r["reward_paper"] is not None
+        assert sum(r[f"action/{a}"] for a in ACTION_NAMES) == pytest.approx(1.0)
+    for update in (10, 20):
+        summary = json.loads((run_dir / f"curve/update_{update:07d}/summary.json").read_text())
+        assert summary["seeds"] == [200_000]
+    actions = read_metrics(run_dir / "metrics.jsonl", kind="actions")
+    assert sum(sum(r[f"count/{a}"] for a in ACTION_NAMES) for r in actions) == 60
+    assert [r["warmup"] for r in actions][:2] == [1.0, 1.0] and actions[-1]["warmup"] == 0.0
+    for name in ("learning_curve.png", "actions.png", "reward_calibration.png"):
+        assert (run_dir / name).exists(), name
+    report = (run_dir / "report.md").read_text()
+    assert "## Learning curve" in report and "Learning bar on highway-fast" in report
+    assert "## Reward head calibration" in report
+    calibration = np.load(run_dir / "reward_calibration.npz")
+    queue = TransitionQueue.load(run_dir / "replay.npz")
+    np.testing.assert_array_equal(calibration["observed"], queue.read_stream(0)["reward"])
 
 
 def test_train__ctrl_c_saves_a_checkpoint_first(tmp_path, bundle, monkeypatch):
@@ -140,7 +168,12 @@ def test_train__non_finite_loss_stops_naming_it_and_keeps_last_checkpoint(
 
 def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     run_dir = tmp_path / "run"
-    train(debug_config(run_dir, bundle, env_steps=40))
+    # A size override: evaluate_run must rebuild the overridden network to restore it.
+    sizes = overrides_class(AgentConfig)(world_model=overrides_class(WorldModelConfig)(deter=24))
+    train(debug_config(run_dir, bundle, env_steps=40, agent_config=sizes))
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["agent"]["world_model"]["deter"] == 24
+    assert saved["agent_overrides"] == {"agent_config.world_model.deter": 24}
     summary = evaluate_run(
         EvalConfig(task="highway-fast", run_dir=run_dir, episodes=1, seed=5, render=True)
     )

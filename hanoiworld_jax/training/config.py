@@ -9,9 +9,20 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+from hanoiworld_jax.agents.config import AgentConfig
+from hanoiworld_jax.agents.dreamerv3 import PixelConfig
+from hanoiworld_jax.agents.vqvae import VQAgentConfig
+from hanoiworld_jax.config_overrides import overrides_class
 from hanoiworld_jax.runlock import RunDirectoryError
+
+AgentConfigOverrides = overrides_class(AgentConfig)
+"""``--agent-config.*``: overrides of the RSSM agents' nested config."""
+PixelConfigOverrides = overrides_class(PixelConfig)
+"""``--pixel-config.*``: overrides of the DreamerV3 CNN's size."""
+VQAgentConfigOverrides = overrides_class(VQAgentConfig)
+"""``--vqvae-config.*``: overrides of the VQ-VAE + ConvLSTM + PPO agent's config."""
 
 AGENTS = ("hanoiworld", "dreamerv3", "vqvae")
 """Agents ``hanoiworld train --agent`` knows: HanoiWorld (frozen-encoder embeddings), the
@@ -49,6 +60,11 @@ class RunPreset:
     """Write train metrics every this many updates."""
     video_episodes: int = 1
     """Evaluation episodes recorded as video."""
+    eval_every: int = 0
+    """Held-out greedy evaluation every this many updates during training (0: none): the
+    learning curve (``kind: "eval"`` records in metrics.jsonl, ``learning_curve.png``)."""
+    curve_episodes: int = 4
+    """Episodes of each evaluation during training (fixed seeds from ``curve_seed``)."""
 
 
 RUN_PRESETS: dict[str, RunPreset] = {
@@ -77,6 +93,8 @@ RUN_PRESETS: dict[str, RunPreset] = {
         eval_episodes=50,
         checkpoint_every=200,
         log_every=10,
+        eval_every=250,
+        curve_episodes=5,
     ),
     "paper": RunPreset(
         agent_size="paper",
@@ -103,7 +121,11 @@ class TrainConfig:
     """Agent to train: hanoiworld (frozen JEPA encoder), dreamerv3 (pixel reconstruction) or
     vqvae (VQ-VAE + ConvLSTM world model, PPO in imagination; discrete actions)."""
     task: str = "highway-fast"
-    """Task: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast."""
+    """Task: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast; or any
+    gymnasium task with 64x64x3 uint8 frames and Discrete(n) or Box(-1, 1, (d,)) actions: a
+    registered id (the toy tasks hanoiworld/bandit, hanoiworld/delayed) or
+    package.module:callable returning a gymnasium.Env (such a task trains on its env's reward;
+    --action must name its action space)."""
     preset: Literal["debug", "quick", "paper"] = "quick"
     """Budget and sizes: debug (seconds, tests), quick (<= 30 min on 2 CPU cores), paper."""
     seed: int = 0
@@ -125,6 +147,11 @@ class TrainConfig:
     """Reward the agent trains on (both are recorded)."""
     action: Literal["discrete", "continuous"] = "discrete"
     """Action space (continuous only on the highway tasks)."""
+    obs: Literal["frames", "kinematics"] = "frames"
+    """Observation: frames (64x64 RGB), or kinematics, the state-observation control:
+    highway-env's Kinematics vector (ego + 5 nearest vehicles x presence, x, y, vx, vy, cos_h,
+    sin_h) into the same RSSM and actor-critic through an MLP encoder and a symlog-MSE decoder;
+    --agent dreamerv3 and driving tasks only; run directory runs/dreamerv3-kinematics_<task>_..."""
     env_steps: int | None = None
     """Override the preset's total env steps."""
     warmup_steps: int | None = None
@@ -139,6 +166,21 @@ class TrainConfig:
     """First seed of the held-out evaluation episodes (training uses seeds < 100000)."""
     checkpoint_every: int | None = None
     """Override the preset's checkpoint interval (updates)."""
+    eval_every: int | None = None
+    """Override the preset's interval (updates) of the evaluation during training; 0: none."""
+    curve_episodes: int | None = None
+    """Override the preset's episodes per evaluation during training."""
+    curve_seed: int = 200_000
+    """First seed of the evaluation episodes during training (the same seeds every time, and
+    neither training's (< 100000) nor the final evaluation's)."""
+    agent_config: AgentConfigOverrides = AgentConfigOverrides()
+    """The hanoiworld/dreamerv3 agent's nested config on top of the preset's (sizes, learning
+    rates, loss weights, imagination), e.g. ``--agent-config.actor-critic.actor-lr 3e-4``; the
+    result is written to config.json."""
+    pixel_config: PixelConfigOverrides = PixelConfigOverrides()
+    """The dreamerv3 agent's CNN on top of the preset's, e.g. ``--pixel-config.depth 16``."""
+    vqvae_config: VQAgentConfigOverrides = VQAgentConfigOverrides()
+    """The vqvae agent's config on top of the preset's, e.g. ``--vqvae-config.policy-lr 1e-3``."""
     keep_checkpoints: int = 2
     """Checkpoints kept on disk (the newest)."""
     progress: bool = True
@@ -149,14 +191,26 @@ class TrainConfig:
             raise ValueError(f"agent must be one of {AGENTS}, got {self.agent!r}")
         if self.preset not in RUN_PRESETS:
             raise ValueError(f"preset must be one of {sorted(RUN_PRESETS)}, got {self.preset!r}")
-        from hanoiworld_jax.envs import TASKS
+        from hanoiworld_jax.envs import resolve_task
 
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; choose one of {sorted(TASKS)}")
-        for name in ("env_steps", "num_envs", "eval_episodes", "checkpoint_every"):
+        # A driving task, a gymnasium id or module:callable, its spaces checked; refuses the
+        # reward/action options an external task cannot honour (ValueError naming the fix).
+        resolve_task(self.task).check_options(reward=self.reward, action=self.action)
+        for name in (
+            "env_steps",
+            "num_envs",
+            "eval_episodes",
+            "checkpoint_every",
+            "curve_episodes",
+        ):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+        if self.eval_every is not None and self.eval_every < 0:
+            raise ValueError(
+                f"eval_every must be >= 0 (0: no evaluation during training), got {self.eval_every}"
+            )
+        self._check_agent_overrides()
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.train_ratio is not None and not self.train_ratio > 0:
@@ -172,6 +226,10 @@ class TrainConfig:
                 "--agent vqvae takes discrete actions only (PPO with a categorical policy); "
                 "use --action discrete"
             )
+        if self.obs not in ("frames", "kinematics"):
+            raise ValueError(f"obs must be 'frames' or 'kinematics', got {self.obs!r}")
+        if self.obs == "kinematics":
+            self._check_kinematics()
         if self.encoder is not None and self.agent != "hanoiworld":
             raise ValueError(f"--encoder is for the hanoiworld agent; {self.agent} reads pixels")
         if self.encoder is not None and not Path(self.encoder).exists():
@@ -193,16 +251,94 @@ class TrainConfig:
                 "num_envs",
                 "eval_episodes",
                 "checkpoint_every",
+                "eval_every",
+                "curve_episodes",
             )
             if getattr(self, name) is not None
         }
         return dataclasses.replace(base, **overrides)
 
+    def _check_agent_overrides(self) -> None:
+        """Overrides for another agent's config are refused (they would be silently ignored);
+        the overridden config is built once, so a bad value fails here, before any work."""
+        from hanoiworld_jax.config_overrides import given
+
+        sets = {
+            "--agent-config": (given(self.agent_config), ("hanoiworld", "dreamerv3")),
+            "--pixel-config": (given(self.pixel_config), ("dreamerv3",)),
+            "--vqvae-config": (given(self.vqvae_config), ("vqvae",)),
+        }
+        for flag, (values, agents) in sets.items():
+            if values and self.agent not in agents:
+                names = ", ".join(f"{flag}.{k.replace('_', '-')}" for k in values)
+                raise ValueError(
+                    f"{names}: {flag}.* is for --agent {'/'.join(agents)}, not {self.agent}"
+                )
+        self.agent_settings()
+
+    def agent_settings(self) -> Any:
+        """The agent's config: the preset's size with this config's overrides applied
+        (``AgentConfig`` for hanoiworld, ``(AgentConfig, PixelConfig)`` for dreamerv3,
+        ``VQAgentConfig`` for vqvae).
+
+        Raises:
+            ValueError: an overridden value fails the config's checks (named in the message).
+        """
+        from hanoiworld_jax.agents.config import agent_config
+        from hanoiworld_jax.agents.dreamerv3 import pixel_config
+        from hanoiworld_jax.agents.vqvae import vq_config
+        from hanoiworld_jax.config_overrides import apply_overrides
+
+        size = self.schedule.agent_size
+        if self.agent == "vqvae":
+            return apply_overrides(vq_config(size), self.vqvae_config)
+        base = apply_overrides(agent_config(size), self.agent_config)
+        if self.agent == "dreamerv3":
+            return base, apply_overrides(pixel_config(size), self.pixel_config)
+        return base
+
+    def _check_kinematics(self) -> None:
+        """``--obs kinematics`` is the DreamerV3 agent's own vector path (its encoder trains
+        with the world model), on a highway-env task; anything else is refused by name."""
+        from hanoiworld_jax.config_overrides import given
+        from hanoiworld_jax.envs import TASKS
+
+        if self.agent != "dreamerv3":
+            why = {
+                "hanoiworld": "hanoiworld's observation is the frozen JEPA encoder's embedding "
+                "of frames, and a state vector has no such encoder",
+                "vqvae": "the VQ-VAE agent's world model is built on image codes",
+            }[self.agent]
+            raise ValueError(
+                f"--obs kinematics is not for --agent {self.agent} ({why}); the kinematics "
+                "control is --agent dreamerv3 --obs kinematics (the same RSSM, heads and "
+                "actor-critic, with an MLP encoder and a symlog-MSE decoder)"
+            )
+        if self.task not in TASKS:
+            raise ValueError(
+                f"--obs kinematics reads highway-env's Kinematics observation: task "
+                f"{self.task!r} is not a driving task; choose one of {sorted(TASKS)}"
+            )
+        pixel = given(self.pixel_config)
+        if pixel:
+            names = ", ".join(f"--pixel-config.{k.replace('_', '-')}" for k in pixel)
+            raise ValueError(f"{names}: --obs kinematics has no CNN; size it with --agent-config")
+
+    @property
+    def agent_name(self) -> str:
+        """The agent as run directories and tables name it: ``<agent>-kinematics`` for the
+        kinematics control, else ``agent``."""
+        return self.agent if self.obs == "frames" else f"{self.agent}-{self.obs}"
+
     @property
     def out_dir(self) -> Path:
         if self.run_dir is not None:
             return Path(self.run_dir)
-        return Path("runs") / f"{self.agent}_{self.task}_{self.preset}_seed{self.seed}"
+        from hanoiworld_jax.envs import resolve_task
+
+        # Gymnasium ids and module:callable names hold "/" and ":"; driving names are kept.
+        task = resolve_task(self.task).safe_name
+        return Path("runs") / f"{self.agent_name}_{task}_{self.preset}_seed{self.seed}"
 
 
 class NonFiniteLossError(RuntimeError):

@@ -46,6 +46,12 @@ from hanoiworld_jax.training.config import (
     RunWriteError,
     TrainConfig,
 )
+from hanoiworld_jax.training.curves import (
+    ActionCounter,
+    evaluate_during_training,
+    log_collect_actions,
+    reward_calibration,
+)
 from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.policies import AgentPolicy, RandomPolicy
 from hanoiworld_jax.training.run_eval import evaluate_agent
@@ -102,7 +108,13 @@ class Run:
     """This process's lock on the run directory (held until :func:`train` returns)."""
     bar: Any = None
     timings: dict[str, float] = dataclasses.field(
-        default_factory=lambda: {"collect": 0.0, "train": 0.0, "sample": 0.0, "checkpoint": 0.0}
+        default_factory=lambda: {
+            "collect": 0.0,
+            "train": 0.0,
+            "sample": 0.0,
+            "checkpoint": 0.0,
+            "eval": 0.0,
+        }
     )
     last_return: float = float("nan")
     pending: tuple[int, Any] | None = None
@@ -430,7 +442,8 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
 
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
-    from hanoiworld_jax.envs import make_env
+    from hanoiworld_jax.config_overrides import given
+    from hanoiworld_jax.envs import make_task_env
     from hanoiworld_jax.envs.collector import Collector
     from hanoiworld_jax.logging import MetricsLogger, config_to_dict, run_meta, write_json_atomic
     from hanoiworld_jax.replay import TransitionQueue
@@ -446,6 +459,11 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
             "train": config_to_dict(cfg),
             "schedule": config_to_dict(sched),
             "agent": config_to_dict(agent.cfg),
+            "agent_overrides": {
+                **{f"agent_config.{k}": v for k, v in given(cfg.agent_config).items()},
+                **{f"pixel_config.{k}": v for k, v in given(cfg.pixel_config).items()},
+                **{f"vqvae_config.{k}": v for k, v in given(cfg.vqvae_config).items()},
+            },
             "encoder_bundle": obs.bundle_path,
         },
     )
@@ -460,8 +478,10 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     train_step = api.make_train_step(agent)
     act_fn = api.make_act_fn(agent)
 
-    action_shape: tuple[int, ...] = () if cfg.action == "discrete" else (2,)
-    action_dtype = np.int32 if cfg.action == "discrete" else np.float32
+    # The agent's action spec is the task's (5 meta-actions, a 2-D box, or an external env's).
+    discrete = agent.action_spec.discrete
+    action_shape: tuple[int, ...] = () if discrete else (agent.action_spec.size,)
+    action_dtype = np.int32 if discrete else np.float32
     spec = {obs.key: obs.spec, "action": (action_shape, action_dtype)}
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=cfg.keep_checkpoints)
     counters = Counters()
@@ -479,11 +499,21 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         if recovery is not None:
             meta["recoveries"] = [*recoveries, recovery]
             write_json_atomic(run_dir / "meta.json", meta)
-        log.info("resumed at update %d, env step %d", counters.updates, counters.env_steps)
+        _say(
+            f"resuming {run_dir} at update {counters.updates}, env step {counters.env_steps} "
+            f"(episode {counters.episodes}) of {sched.env_steps} env steps"
+        )
     if queue is None:
         queue = TransitionQueue(sched.replay_capacity, sched.num_envs, spec, seed=cfg.seed)
 
-    env_fn = functools.partial(make_env, cfg.task, reward=cfg.reward, action=cfg.action)
+    env_fn = functools.partial(make_task_env, cfg.task, reward=cfg.reward, action=cfg.action)
+    if cfg.obs == "kinematics":
+        from hanoiworld_jax.envs import make_env
+
+        # The state vector is the observation (stored as "vector"); training draws no frames.
+        env_fn = functools.partial(
+            make_env, cfg.task, reward=cfg.reward, action=cfg.action, obs=cfg.obs, render=False
+        )
     collector = Collector(
         env_fn,
         sched.num_envs,
@@ -527,6 +557,14 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     )
 
 
+def _say(message: str) -> None:
+    """A line for the person at the terminal (stderr, beside the progress bar), and the log."""
+    import sys
+
+    log.info(message)
+    print(message, file=sys.stderr, flush=True)
+
+
 def _collect_policy(run: Run) -> Any:
     """The random warm-up policy until ``warmup_steps``, then the agent's exploring policy
     acting with the current parameters."""
@@ -534,7 +572,9 @@ def _collect_policy(run: Run) -> Any:
 
     cfg, sched, counters = run.cfg, run.sched, run.counters
     if counters.env_steps < sched.warmup_steps:
-        return RandomPolicy(cfg.action, sched.num_envs, cfg.seed * 7919 + counters.collect_calls)
+        return RandomPolicy(
+            run.agent.action_spec, sched.num_envs, cfg.seed * 7919 + counters.collect_calls
+        )
     if run.agent_policy is None:
         run.agent_policy = AgentPolicy(
             run.agent,
@@ -556,12 +596,14 @@ def collect_phase(run: Run) -> None:
     sched, counters = run.sched, run.counters
     t0 = time.perf_counter()
     policy = _collect_policy(run)
+    counter = ActionCounter(policy, run.agent.action_spec.size)
     remaining = math.ceil((sched.env_steps - counters.env_steps) / sched.num_envs)
     calls = min(sched.collect_chunk, remaining)
-    episodes = run.collector.collect(policy, calls)
+    episodes = run.collector.collect(counter, calls)
     counters.collect_calls += 1
     counters.env_steps += calls * sched.num_envs
     run.timings["collect"] += time.perf_counter() - t0
+    log_collect_actions(run, counter, "warmup" if isinstance(policy, RandomPolicy) else "agent")
     for ep in episodes:
         counters.episodes += 1
         run.last_return = ep.episode_return
@@ -591,7 +633,8 @@ def update_target(run: Run) -> int:
 
 def update_phase(run: Run) -> None:
     """Phase 3, training: train steps on prefetched replay batches up to :func:`update_target`,
-    a checkpoint every ``checkpoint_every`` updates."""
+    a checkpoint every ``checkpoint_every`` updates and an evaluation (a point of the learning
+    curve) every ``eval_every``."""
     import jax
 
     from hanoiworld_jax.replay import Prefetcher
@@ -618,6 +661,9 @@ def update_phase(run: Run) -> None:
             if counters.updates % run.sched.checkpoint_every == 0:
                 run.flush_metrics()
                 run.save()
+            if run.sched.eval_every and counters.updates % run.sched.eval_every == 0:
+                run.flush_metrics()
+                evaluate_during_training(run)
     if run.bar is not None:
         run.bar.set_postfix(
             updates=counters.updates,
@@ -697,6 +743,10 @@ def _train_opened(run: Run) -> dict[str, Any]:
         raise KeyboardInterrupt
 
     try:
+        try:
+            reward_calibration(run)
+        except Exception as err:  # a diagnostic must never cost the run its evaluation
+            log.warning("could not compute the reward calibration: %s", err)
         summary = evaluate_agent(
             cfg,
             run.agent,

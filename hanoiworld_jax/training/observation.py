@@ -43,7 +43,11 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
     clip = ENCODER_PRESETS["default" if preset_name == "quick" else preset_name].clip_frames
     # The clip length is in the name: bundles cached before two-frame clips (still frames)
     # must not be picked up by a run that expects clips.
-    name = f"{cfg.task}_{preset_name}{tag}_clip{clip}_seed{cfg.seed}"
+    # A filesystem-safe task name: gymnasium ids and module:callable hold "/" and ":".
+    from hanoiworld_jax.envs import resolve_task
+
+    task = resolve_task(cfg.task).safe_name
+    name = f"{task}_{preset_name}{tag}_clip{clip}_seed{cfg.seed}"
     out_dir = Path("runs") / "encoders" / name
     bundle = out_dir / "bundle"
     if (bundle / "bundle.json").exists():
@@ -74,7 +78,8 @@ class Observation:
     """What an agent reads, what replay stores, and how frames become it (host side)."""
 
     key: str
-    """Batch key of the observation: "embed" (HanoiWorld) or "frame" (DreamerV3)."""
+    """Batch key of the observation: "embed" (HanoiWorld), "frame" (DreamerV3) or "vector"
+    (the kinematics control: the env's state vector, as the collector and act function see it)."""
     spec: tuple[tuple[int, ...], Any]
     """Replay shape and dtype of one step's observation."""
     encode: Any
@@ -109,6 +114,12 @@ class Observation:
 
 def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -> Observation:
     """The run's observation pipeline; HanoiWorld loads (or trains) its encoder bundle."""
+    if cfg.obs == "kinematics":
+        from hanoiworld_jax.envs.tasks import KINEMATICS_DIM
+
+        # highway-env's Kinematics vector as the env returns it: float32 in replay (42 floats
+        # a step, so no float16 rounding is worth it), no encoder (the agent's MLP trains).
+        return Observation("vector", ((KINEMATICS_DIM,), np.float32), None, None)
     if cfg.agent in PIXEL_AGENTS:
         return Observation("frame", ((64, 64, 3), np.uint8), None, None)
     from hanoiworld_jax.encoder import load_bundle

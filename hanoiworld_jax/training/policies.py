@@ -12,21 +12,31 @@ from hanoiworld_jax.training.observation import Observation
 
 
 class RandomPolicy:
-    """Uniformly random actions for N envs (warm-up), seeded."""
+    """Uniformly random actions for N envs (warm-up), seeded.
 
-    def __init__(self, action: str, num_envs: int, seed: int) -> None:
+    ``action``: the agent's ``ActionSpec`` (n discrete actions, or a box of ``size`` dimensions
+    in [-1, 1]), or a driving task's action mode "discrete" (5 meta-actions) / "continuous"
+    (2-D box).
+    """
+
+    def __init__(self, action: Any, num_envs: int, seed: int) -> None:
+        if isinstance(action, str):
+            self.discrete, self.size = action == "discrete", 5 if action == "discrete" else 2
+        else:
+            self.discrete, self.size = bool(action.discrete), int(action.size)
         self.action, self.num_envs = action, num_envs
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-        if self.action == "discrete":
-            return self.rng.integers(0, 5, size=self.num_envs).astype(np.int32)
-        return self.rng.uniform(-1.0, 1.0, size=(self.num_envs, 2)).astype(np.float32)
+        if self.discrete:
+            return self.rng.integers(0, self.size, size=self.num_envs).astype(np.int32)
+        return self.rng.uniform(-1.0, 1.0, size=(self.num_envs, self.size)).astype(np.float32)
 
 
 class AgentPolicy:
     """The agent's act function as a host policy on observations ``[N, ...]`` (embeddings
-    ``[N, E]`` for HanoiWorld, frames ``[N, 64, 64, 3]`` for DreamerV3).
+    ``[N, E]`` for HanoiWorld, frames ``[N, 64, 64, 3]`` for DreamerV3, state vectors
+    ``[N, D]`` float32 for the kinematics control).
 
     Keeps the RSSM carry between calls; row i resets when ``is_first[i]``. Keys are
     ``fold_in(root, call index)`` so a policy is reproducible given its seed. ``convert`` maps
@@ -72,7 +82,9 @@ class AgentPolicy:
 class EvalAgentPolicy:
     """A trained agent in the evaluation protocol: ``reset(seed)``, ``act(obs, env)``.
 
-    Greedy (the policy's mode); each episode starts from the RSSM's initial state.
+    Greedy (the policy's mode); each episode starts from the RSSM's initial state. ``act``
+    gets the env's observation: a frame, or the kinematics control's state vector ``[D]``
+    (which passes through unchanged: no clip history, no encoder).
     """
 
     def __init__(self, agent: Any, act_fn: Any, params: Any, obs: Observation, key: Any) -> None:

@@ -6,6 +6,12 @@ Writes into the run directory:
   (the paper's appendix figures), plus the embedding decoder loss;
 - ``actor_critic.png``: actor, critic and slow-critic losses, entropy, return scale;
 - ``returns.png``: training episode returns against env steps;
+- ``learning_curve.png``: the held-out greedy evaluations during training (``eval_every``)
+  against env steps, with the task's scripted floors and the learning bar;
+- ``actions.png``: the actions of the collection policy and of the greedy policy over
+  training (stacked);
+- ``reward_calibration.png``: the reward head's prediction against the observed reward on the
+  newest replayed steps, terminal steps marked, and the continue head (RSSM agents);
 - ``report.md``: the evaluation table (mean ± std over held-out episodes), the file list, and
   the run's recoveries when a ``--resume`` fell back to an older checkpoint or continued with
   an empty queue (``--fresh-replay``), from ``meta.json``.
@@ -68,6 +74,82 @@ def recovery_lines(run_dir: str | Path) -> list[str]:
     return lines
 
 
+def learning_curve_lines(run_dir: Path, task: str) -> list[str]:
+    """The evaluations during training as a markdown table (and the learning bar's verdict)."""
+    from hanoiworld_jax.floors import floor_bar
+
+    metrics_path = run_dir / "metrics.jsonl"
+    records = read_metrics(metrics_path, kind="eval") if metrics_path.exists() else []
+    if not records:
+        return []
+    bar = floor_bar(task)
+    actions = [k for k in records[0] if k.startswith("action/")]
+    head = ["env steps", "update", "return", "collision rate", "speed m/s"]
+    head += [k.split("/", 1)[1] for k in actions]
+    lines = [
+        "## Learning curve (held-out greedy evaluations during training)",
+        "",
+        f"Each row: the same {int(records[0].get('episodes') or 0)} held-out episodes (seeds "
+        "from `curve_seed`); return in the run's reward mode; action columns: the fraction of "
+        "the greedy policy's actions.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+
+    def cell(value: Any, digits: int) -> str:
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
+    for r in records:
+        row = [str(r["step"]), str(int(r.get("updates", 0))), cell(r.get("reward"), 2)]
+        row += [cell(r.get("collision_rate"), 2), cell(r.get("mean_speed"), 1)]
+        row += [cell(r.get(k), 2) for k in actions]
+        lines.append("| " + " | ".join(row) + " |")
+    if bar is not None:
+        met = [
+            r["step"]
+            for r in records
+            if r.get("collision_rate") is not None
+            and r.get("reward_paper") is not None
+            and bar.met(r["collision_rate"], r["reward_paper"])
+        ]
+        verdict = (
+            f"first met at env step {met[0]} ({len(met)} of {len(records)} evaluations)"
+            if met
+            else "not met by any evaluation"
+        )
+        lines += [
+            "",
+            f"Learning bar on {task}: collision rate <= {bar.collision_rate} and paper reward "
+            f">= {bar.reward_paper:.2f} (0.95 x `{bar.policy}`): {verdict}.",
+        ]
+    return [*lines, ""]
+
+
+def calibration_lines(run_dir: Path) -> list[str]:
+    """The reward calibration's summary numbers."""
+    import numpy as np
+
+    from hanoiworld_jax.training.curves import calibration_summary
+
+    path = run_dir / "reward_calibration.npz"
+    if not path.exists():
+        return []
+    with np.load(path) as data:
+        stats = calibration_summary({k: data[k] for k in data.files})
+    return [
+        "## Reward head calibration (newest replayed steps)",
+        "",
+        f"{int(stats['steps'])} steps: mean |predicted - observed| reward {stats['mae']:.3f}, "
+        f"correlation {stats['corr']:.2f}; {int(stats['terminal_steps'])} terminal steps: "
+        f"observed reward there {stats['obs_at_terminal']:.3f}, predicted "
+        f"{stats['pred_at_terminal']:.3f}; predicted continue probability "
+        f"{stats['cont_at_terminal']:.2f} at terminal steps, {stats['cont_elsewhere']:.2f} "
+        "elsewhere.",
+        "",
+    ]
+
+
 def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
     """Writes the figures and ``report.md``; returns the report path."""
     run_dir = Path(run_dir)
@@ -105,6 +187,14 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
     plot_returns(
         {"training episodes": (xs, ys)}, run_dir / "returns.png", window=max(1, len(ys) // 20)
     )
+    from hanoiworld_jax.training.curves import plot_actions, plot_learning_curve
+
+    figures = ["world_model_losses.png", "actor_critic.png", "returns.png"]
+    for name, draw in (("learning_curve.png", plot_learning_curve), ("actions.png", plot_actions)):
+        if draw(run_dir) is not None:
+            figures.append(name)
+    if (run_dir / "reward_calibration.png").exists():
+        figures.append("reward_calibration.png")
     videos = sorted((run_dir / "eval").glob("episode_*")) if (run_dir / "eval").exists() else []
     lines = [
         f"# Run report: {run_dir.name}",
@@ -114,9 +204,11 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
         f"`{summary['reward_mode']}` (both returns shown).",
         "",
         markdown_table([(summary["task"], summary["policy"], summary)]),
-        "Figures: `world_model_losses.png`, `actor_critic.png`, `returns.png`.",
+        "Figures: " + ", ".join(f"`{f}`" for f in figures) + ".",
         "Video: " + (", ".join(f"`eval/{v.name}`" for v in videos) if videos else "none") + ".",
         "",
+        *learning_curve_lines(run_dir, summary.get("task", "")),
+        *calibration_lines(run_dir),
     ]
     recoveries = recovery_lines(run_dir)
     if recoveries:

@@ -6,8 +6,10 @@ scripted floors.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,21 @@ from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.policies import EvalAgentPolicy
 
 log = logging.getLogger(__name__)
+
+
+def _eval_env(obs: Observation) -> tuple[Callable[..., Any] | None, bool]:
+    """``(env_factory, needs_frames)`` of the harness for a run's observation.
+
+    The frame agents read the rendered frames (the harness's default env). The kinematics
+    control reads the env's state vector, so its env is made with ``obs="kinematics"``: the
+    policy gets the vector, and the frames, drawn when a video is recorded, reach the video
+    through ``info["frame"]``.
+    """
+    if obs.key != "vector":
+        return None, True
+    from hanoiworld_jax.envs import make_env
+
+    return functools.partial(make_env, obs="kinematics"), False
 
 
 def evaluate_agent(
@@ -29,24 +46,68 @@ def evaluate_agent(
     *,
     out: Path,
     episodes: int | None = None,
+    seed: int | None = None,
+    video_episodes: int | None = None,
+    wrap: Callable[[Any], Any] | None = None,
 ) -> dict[str, Any]:
-    """Greedy-policy evaluation on held-out seeds through the common harness."""
+    """Greedy-policy evaluation on held-out seeds through the common harness.
+
+    Args:
+        episodes, seed, video_episodes: default the final evaluation's (the preset's episodes
+            and video, ``cfg.eval_seed``); the evaluations during training pass their own.
+        wrap: wraps the evaluation policy (e.g. to count its actions).
+    """
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
     sched = cfg.schedule
+    env_factory, needs_frames = _eval_env(obs)
     eval_cfg = EvalConfig(
         task=cfg.task,
-        policy=cfg.agent,
+        policy=cfg.agent_name,
         episodes=episodes or sched.eval_episodes,
-        seed=cfg.eval_seed,
+        seed=cfg.eval_seed if seed is None else seed,
         reward=cfg.reward,
         action=cfg.action,
         out=out,
-        video_episodes=sched.video_episodes,
-        render=True,
+        video_episodes=sched.video_episodes if video_episodes is None else video_episodes,
+        # The frame agents always need frames; the kinematics control only for its videos.
+        render=True if needs_frames else None,
     )
     policy = EvalAgentPolicy(agent, act_fn, params, obs, key)
-    return run_evaluation(eval_cfg, policy=policy, policy_name=cfg.agent, needs_frames=True)
+    if wrap is not None:
+        policy = wrap(policy)
+    return run_evaluation(
+        eval_cfg,
+        policy=policy,
+        policy_name=cfg.agent_name,
+        needs_frames=needs_frames,
+        env_factory=env_factory,
+    )
+
+
+def train_config_from_json(saved: dict[str, Any]) -> TrainConfig:
+    """The ``TrainConfig`` of a run from its ``config.json`` ``train`` entry (paths and the
+    nested ``--agent-config``/``--pixel-config``/``--vqvae-config`` overrides rebuilt;
+    ``resume``/``fresh_replay`` dropped; keys of other versions ignored)."""
+    from hanoiworld_jax.config_overrides import overrides_from_dict
+    from hanoiworld_jax.training import config as config_module
+
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    overrides = {
+        "agent_config": config_module.AgentConfigOverrides.target,
+        "pixel_config": config_module.PixelConfigOverrides.target,
+        "vqvae_config": config_module.VQAgentConfigOverrides.target,
+    }
+    values: dict[str, Any] = {}
+    for key, value in saved.items():
+        if key not in fields or key in ("resume", "fresh_replay"):
+            continue
+        if key in overrides:
+            value = overrides_from_dict(overrides[key], value)
+        elif key in ("encoder", "run_dir") and value is not None:
+            value = Path(value)
+        values[key] = value
+    return TrainConfig(**values)
 
 
 def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
@@ -62,14 +123,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     if not config_path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
     saved = json.loads(config_path.read_text())
-    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    train_cfg = TrainConfig(
-        **{
-            k: (Path(v) if k in ("encoder", "run_dir") and v is not None else v)
-            for k, v in saved["train"].items()
-            if k in train_fields and k not in ("resume", "fresh_replay")
-        }
-    )
+    train_cfg = train_config_from_json(saved["train"])
     if eval_cfg.task != train_cfg.task:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
     obs = setup_observation(train_cfg, saved["encoder_bundle"])
@@ -94,4 +148,11 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out or run_dir / f"eval_seed{eval_cfg.seed}")
-    return run_evaluation(cfg, policy=policy, policy_name=train_cfg.agent, needs_frames=True)
+    env_factory, needs_frames = _eval_env(obs)
+    return run_evaluation(
+        cfg,
+        policy=policy,
+        policy_name=train_cfg.agent_name,
+        needs_frames=needs_frames,
+        env_factory=env_factory,
+    )

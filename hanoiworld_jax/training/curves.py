@@ -1,0 +1,386 @@
+"""Learning curves and diagnostics of a run (host): what a researcher debugging an agent reads.
+
+- :func:`evaluate_during_training`: every ``eval_every`` updates, the greedy policy on
+  ``curve_episodes`` fixed held-out seeds (``curve_seed``, the same every time, so points
+  differ by the policy only); one ``kind: "eval"`` record in ``metrics.jsonl`` (and
+  TensorBoard ``eval/*``) with the mean returns, collision rate, speed and the fraction of each
+  action, and ``learning_curve.png`` redrawn at once (watch it while the run trains).
+- :class:`ActionCounter`: counts the actions the collection policy takes (warm-up and
+  exploring), one ``kind: "actions"`` record per collect phase: the stacked histogram of
+  actions over training (``actions.png``).
+- :func:`reward_calibration`: at the end of training, the reward head's mean and the continue
+  probability at the posterior state of the newest replayed steps against the observed rewards
+  and terminations (``reward_calibration.npz`` and ``.png``; RSSM agents).
+
+Figures: :func:`plot_learning_curve`, :func:`plot_actions`, :func:`plot_reward_calibration`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+CURVE_DIR = "curve"
+"""Run-directory folder of the evaluations during training: ``curve/update_<n>/``."""
+CALIBRATION_STEPS = 2048
+"""Newest replayed steps per stream the reward calibration reads."""
+
+
+def action_names(num_actions: int, task: str) -> list[str]:
+    """highway-env's meta-action names on the driving tasks (5 actions), else ``a0..``."""
+    from hanoiworld_jax.envs import ACTION_NAMES
+
+    if num_actions == len(ACTION_NAMES) and not ("/" in task or ":" in task):
+        return list(ACTION_NAMES)
+    return [f"a{i}" for i in range(num_actions)]
+
+
+class ActionCounter:
+    """Wraps a collection policy ``(obs [N, ...], is_first [N]) -> actions [N]`` and counts
+    the discrete actions it returns (nothing for continuous actions)."""
+
+    def __init__(self, policy: Any, num_actions: int) -> None:
+        self.policy = policy
+        self.counts = np.zeros(num_actions, np.int64)
+
+    def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+        actions = self.policy(obs, is_first)
+        if np.issubdtype(np.asarray(actions).dtype, np.integer):
+            self.counts += np.bincount(np.asarray(actions).ravel(), minlength=self.counts.size)[
+                : self.counts.size
+            ]
+        return actions
+
+
+class _CountingEvalPolicy:
+    """The evaluation protocol's policy (``reset``, ``act``), counting its discrete actions."""
+
+    def __init__(self, policy: Any, num_actions: int) -> None:
+        self.policy = policy
+        self.counts = np.zeros(num_actions, np.int64)
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def act(self, obs: np.ndarray, env: Any) -> Any:
+        action = self.policy.act(obs, env)
+        if isinstance(action, int | np.integer):
+            self.counts[int(action)] += 1
+        return action
+
+
+def _fractions(counts: np.ndarray, names: Sequence[str], prefix: str) -> dict[str, float]:
+    total = max(1, int(counts.sum()))
+    return {f"{prefix}{name}": float(c) / total for name, c in zip(names, counts, strict=True)}
+
+
+def evaluate_during_training(run: Any) -> dict[str, Any]:
+    """One point of the learning curve: the greedy policy on the fixed held-out seeds.
+
+    Writes ``curve/update_<n>/`` (episodes.jsonl, summary.json; no video), one ``eval`` record
+    at the current env step, and redraws ``learning_curve.png``.
+
+    Returns:
+        The evaluation summary.
+    """
+    import jax
+
+    from hanoiworld_jax.training.run_eval import evaluate_agent
+
+    cfg, sched, counters = run.cfg, run.sched, run.counters
+    t0 = time.perf_counter()
+    num_actions = run.agent.action_spec.size
+    counting: dict[str, _CountingEvalPolicy] = {}
+
+    def wrap(policy: Any) -> Any:
+        counting["policy"] = _CountingEvalPolicy(policy, num_actions)
+        return counting["policy"]
+
+    summary = evaluate_agent(
+        cfg,
+        run.agent,
+        run.act_fn,
+        run.state.params,
+        run.obs,
+        jax.random.fold_in(run.key_eval, counters.updates),
+        out=run.run_dir / CURVE_DIR / f"update_{counters.updates:07d}",
+        episodes=sched.curve_episodes,
+        seed=cfg.curve_seed,
+        video_episodes=0,
+        wrap=wrap,
+    )
+    record: dict[str, Any] = {"updates": counters.updates, "episodes": summary["episodes"]}
+    for key in ("reward", "reward_paper", "reward_env", "collision_rate", "mean_speed", "length"):
+        stat = summary.get(key)
+        if isinstance(stat, dict):
+            record[key] = stat["mean"]
+    if run.agent.action_spec.discrete:
+        names = action_names(num_actions, cfg.task)
+        record.update(_fractions(counting["policy"].counts, names, "action/"))
+    run.logger.write(counters.env_steps, record, kind="eval")
+    seconds = time.perf_counter() - t0
+    run.timings["eval"] = run.timings.get("eval", 0.0) + seconds
+    try:
+        plot_learning_curve(run.run_dir)
+    except Exception as err:  # a figure must never stop a run
+        log.warning("could not draw the learning curve: %s", err)
+    log.info(
+        "update %d, env step %d: held-out return %.2f (%.1f s)",
+        counters.updates,
+        counters.env_steps,
+        record.get("reward", float("nan")),
+        seconds,
+    )
+    return summary
+
+
+def log_collect_actions(run: Any, counter: ActionCounter, source: str) -> None:
+    """One ``actions`` record: the counts the collection policy took since the last one."""
+    if not run.agent.action_spec.discrete or counter.counts.sum() == 0:
+        return
+    names = action_names(counter.counts.size, run.cfg.task)
+    record = {f"count/{n}": float(c) for n, c in zip(names, counter.counts, strict=True)}
+    record["warmup"] = float(source == "warmup")
+    run.logger.write(run.counters.env_steps, record, kind="actions")
+
+
+def reward_calibration(run: Any) -> Path | None:
+    """The reward head's prediction on the newest replayed steps against the observed reward.
+
+    Reads up to :data:`CALIBRATION_STEPS` newest steps of each stream of the queue (no
+    sampling: the queue's RNG is left alone), runs the world model's posterior over them and
+    writes ``reward_calibration.npz`` (``predicted``, ``observed``, ``cont``, ``is_terminal``)
+    and ``reward_calibration.png``. None for agents without a reward predictor (VQ-VAE).
+    """
+    import jax
+
+    from hanoiworld_jax.agents.diagnostics import make_reward_predictor
+
+    predict = make_reward_predictor(run.agent)
+    if predict is None or len(run.queue) == 0:
+        return None
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("pred", "obs", "cont", "term")}
+    for stream in range(run.queue.num_streams):
+        steps = run.queue.read_stream(stream)
+        n = min(len(steps["reward"]), CALIBRATION_STEPS)
+        if n == 0:
+            continue
+        window = {k: v[-n:][None] for k, v in steps.items()}
+        window["is_first"] = window["is_first"].copy()
+        window["is_first"][0, 0] = True  # the window may start mid-episode
+        batch = run.obs.to_batch(window)
+        out = jax.device_get(predict(run.state.params, batch, jax.random.fold_in(run.key_eval, 7)))
+        parts["pred"].append(np.asarray(out["reward"][0], np.float32))
+        parts["cont"].append(np.asarray(out["cont"][0], np.float32))
+        parts["obs"].append(np.asarray(steps["reward"][-n:], np.float32))
+        parts["term"].append(np.asarray(steps["is_terminal"][-n:], bool))
+    if not parts["pred"]:
+        return None
+    data = {
+        "predicted": np.concatenate(parts["pred"]),
+        "observed": np.concatenate(parts["obs"]),
+        "cont": np.concatenate(parts["cont"]),
+        "is_terminal": np.concatenate(parts["term"]),
+    }
+    path = run.run_dir / "reward_calibration.npz"
+    tmp = path.with_name(".reward_calibration.tmp.npz")
+    np.savez(tmp, **data)
+    tmp.replace(path)
+    plot_reward_calibration(data, run.run_dir / "reward_calibration.png", task=run.cfg.task)
+    return path
+
+
+def calibration_summary(data: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean absolute error and correlation of predicted vs observed reward, and the mean
+    predicted continue probability on terminal and non-terminal steps."""
+    pred, obs, term, cont = (
+        data["predicted"],
+        data["observed"],
+        data["is_terminal"].astype(bool),
+        data["cont"],
+    )
+    out = {"steps": float(pred.size), "mae": float(np.mean(np.abs(pred - obs)))}
+    out["corr"] = float(np.corrcoef(pred, obs)[0, 1]) if pred.size > 1 and obs.std() > 0 else 0.0
+    out["terminal_steps"] = float(term.sum())
+    out["cont_at_terminal"] = float(cont[term].mean()) if term.any() else float("nan")
+    out["cont_elsewhere"] = float(cont[~term].mean()) if (~term).any() else float("nan")
+    out["pred_at_terminal"] = float(pred[term].mean()) if term.any() else float("nan")
+    out["obs_at_terminal"] = float(obs[term].mean()) if term.any() else float("nan")
+    return out
+
+
+# ---- figures ---------------------------------------------------------------------------------
+
+
+def _floors(task: str, reward_key: str) -> dict[str, tuple[float, float]]:
+    """``{policy: (reward, collision_rate)}`` of the task's scripted floors (paper reward
+    mode: the floors table is in it; env reward: its env column)."""
+    from hanoiworld_jax.floors import FLOORS
+
+    field = "reward_env" if reward_key == "reward_env" else "reward_paper"
+    return {
+        name: (getattr(floor, field), floor.collision_rate)
+        for name, floor in FLOORS.get(task, {}).items()
+    }
+
+
+def plot_learning_curve(run_dir: str | Path) -> Path | None:
+    """``learning_curve.png``: held-out greedy return (paper and env reward) and collision rate
+    against env steps, with the task's scripted floors as horizontal lines and the learning
+    bar where the task has one. None when the run has no ``eval`` records yet."""
+    import json
+
+    from hanoiworld_jax.floors import floor_bar
+    from hanoiworld_jax.logging import read_metrics
+    from hanoiworld_jax.report import _pyplot
+
+    run_dir = Path(run_dir)
+    records = read_metrics(run_dir / "metrics.jsonl", kind="eval")
+    if not records:
+        return None
+    try:
+        task = json.loads((run_dir / "config.json").read_text())["train"]["task"]
+    except (OSError, ValueError, KeyError):
+        task = ""
+    plt = _pyplot()
+    has_cr = any(r.get("collision_rate") is not None for r in records)
+    panels = ["reward_paper", "reward_env"] if records[0].get("reward_paper") is not None else []
+    panels = panels or ["reward"]
+    if has_cr:
+        panels.append("collision_rate")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
+    xs = [r["step"] for r in records]
+    bar = floor_bar(task)
+    for ax, key in zip(axes.flat, panels, strict=True):
+        ys = [r.get(key) for r in records]
+        ax.plot(xs, ys, "o-", lw=1.6, color="C0", label="agent (greedy)")
+        floors = _floors(task, key)
+        for i, (name, (reward, cr)) in enumerate(sorted(floors.items())):
+            value = cr if key == "collision_rate" else reward
+            ax.axhline(value, ls="--", lw=1, color=f"C{i + 1}", label=name)
+        if bar is not None and key == "reward_paper":
+            ax.axhline(bar.reward_paper, ls=":", lw=1.5, color="k", label="bar (0.95 best)")
+        if bar is not None and key == "collision_rate":
+            ax.axhline(bar.collision_rate, ls=":", lw=1.5, color="k", label="bar (0.05)")
+        ax.set_title({"collision_rate": "collision rate"}.get(key, f"return ({key})"))
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    n = records[-1].get("updates")
+    fig.suptitle(
+        f"held-out greedy evaluation during training ({task}; last point: update "
+        f"{int(n) if n is not None else '?'})",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    path = run_dir / "learning_curve.png"
+    tmp = run_dir / ".learning_curve.tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def plot_actions(run_dir: str | Path) -> Path | None:
+    """``actions.png``: the fraction of each action against env steps, stacked, for the
+    collection policy (the end of the random warm-up marked) and for the greedy policy of each
+    evaluation."""
+    from hanoiworld_jax.logging import read_metrics
+    from hanoiworld_jax.report import _pyplot
+
+    run_dir = Path(run_dir)
+    collect = read_metrics(run_dir / "metrics.jsonl", kind="actions")
+    evals = read_metrics(run_dir / "metrics.jsonl", kind="eval")
+    evals = [r for r in evals if any(k.startswith("action/") for k in r)]
+    if not collect and not evals:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), squeeze=False)
+    panels = (
+        (axes[0, 0], collect, "count/", "collection policy (per collect phase)"),
+        (axes[0, 1], evals, "action/", "greedy policy (held-out evaluations)"),
+    )
+    for ax, records, prefix, title in panels:
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("fraction of actions")
+        ax.grid(alpha=0.3)
+        if not records:
+            ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+            continue
+        names = [k[len(prefix) :] for k in records[0] if k.startswith(prefix)]
+        counts = np.array([[r.get(prefix + n) or 0.0 for n in names] for r in records])
+        fractions = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1e-9)
+        xs = [r["step"] for r in records]
+        if len(xs) == 1:
+            xs = [xs[0] - 0.5, xs[0] + 0.5]
+            fractions = np.repeat(fractions, 2, axis=0)
+        ax.stackplot(xs, fractions.T, labels=names, alpha=0.85)
+        warm = [r["step"] for r in records if r.get("warmup")]
+        if warm:
+            ax.axvline(max(warm), color="k", ls="--", lw=1.2, label="end of random warm-up")
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    path = run_dir / "actions.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_reward_calibration(data: dict[str, np.ndarray], path: str | Path, *, task: str) -> Path:
+    """Predicted against observed reward per replayed step (terminal steps marked), and the
+    continue probability on terminal and other steps."""
+    from hanoiworld_jax.report import _pyplot
+
+    plt = _pyplot()
+    pred, obs = data["predicted"], data["observed"]
+    term = data["is_terminal"].astype(bool)
+    stats = calibration_summary(data)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    ax = axes[0]
+    ax.scatter(obs[~term], pred[~term], s=4, alpha=0.3, label="steps")
+    ax.scatter(obs[term], pred[term], s=22, marker="x", color="C3", label="terminal (crash/end)")
+    lo = float(min(obs.min(), pred.min()))
+    hi = float(max(obs.max(), pred.max()))
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="y = x")
+    ax.set_xlabel("observed reward")
+    ax.set_ylabel("reward head's mean")
+    ax.set_title(
+        f"reward calibration ({task}): MAE {stats['mae']:.3f}, corr {stats['corr']:.2f}",
+        fontsize=10,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    bins = np.linspace(0.0, 1.0, 21)
+    ax.hist(data["cont"][~term], bins=bins, alpha=0.6, density=True, label="non-terminal")
+    if term.any():
+        ax.hist(data["cont"][term], bins=bins, alpha=0.6, density=True, label="terminal")
+    ax.set_xlabel("predicted continue probability")
+    ax.set_title(f"continue head ({int(term.sum())} terminal of {term.size} steps)", fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+__all__ = [
+    "ActionCounter",
+    "calibration_summary",
+    "evaluate_during_training",
+    "log_collect_actions",
+    "plot_actions",
+    "plot_learning_curve",
+    "plot_reward_calibration",
+    "reward_calibration",
+]
