@@ -9,6 +9,9 @@ Layout of a bundle directory::
                        "sha256": {"head.msgpack": hex}}
       backbone/       the frozen backbone, written by hanoiworld_jax.vjepa2.save
       head.msgpack    the student head's parameters (bottleneck, spatial predictor, mask token)
+      embed_norm.npz  optional: per-dimension mean and std of the embedding (bundle.json then
+                      has "embed_norm": "embed_norm.npz" and its sha256); ``embed`` returns
+                      the standardised embedding (x - mean) / std
 
 It is written into a temporary sibling directory and renamed into place, so a crash never leaves
 a half-written bundle; ``bundle.json`` (and the backbone's ``config.json``) hold a sha256 of each
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -46,6 +50,70 @@ BUNDLE_VERSION = 1
 BUNDLE_FILE = "bundle.json"
 BACKBONE_DIR = "backbone"
 HEAD_FILE = "head.msgpack"
+NORM_FILE = "embed_norm.npz"
+"""Optional: the per-dimension mean and std that standardise the embedding (see
+:func:`embedding_statistics`); a bundle without it embeds unnormalised (bundles written before
+the file existed, and runs trained on them, keep their behaviour)."""
+STD_FLOOR_FRACTION = 1e-2
+"""A dimension's std is floored at this fraction of the median std (a near-constant dimension
+is not blown up into quantisation noise)."""
+
+
+def embedding_statistics(embeddings: np.ndarray) -> dict[str, np.ndarray]:
+    """The per-dimension standardisation of a set of embeddings.
+
+    Why: the head's pooled output is mostly a constant offset (measured on the quick
+    highway-fast and roundabout-fast bundles: per-dimension std 0.03 around means of
+    magnitude 0.93), so the RSSM's posterior, whose first layer mixes the embedding with h
+    before a layer norm, and the embedding decoder's squared error saw almost none of what
+    changes between frames; the world model then learned neither rewards nor crashes.
+    Standardised, every dimension varies by about 1, as DreamerV3's vector inputs do.
+
+    Args:
+        embeddings: ``[N, E]`` unnormalised embeddings (N >= 2) of representative frames.
+
+    Returns:
+        ``{"mean": [E], "std": [E]}`` float32; ``std`` floored at
+        :data:`STD_FLOOR_FRACTION` x its median (and at 1e-8).
+    """
+    x = np.asarray(embeddings, np.float64)
+    if x.ndim != 2 or len(x) < 2:
+        raise ValueError(f"embedding statistics need [N >= 2, E] embeddings, got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("embedding statistics: the embeddings hold NaN or inf")
+    std = x.std(axis=0)
+    floor = max(float(np.median(std)) * STD_FLOOR_FRACTION, 1e-8)
+    return {
+        "mean": x.mean(axis=0).astype(np.float32),
+        "std": np.maximum(std, floor).astype(np.float32),
+    }
+
+
+def _norm_bytes(norm: Mapping[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(
+        buffer, mean=np.asarray(norm["mean"], np.float32), std=np.asarray(norm["std"], np.float32)
+    )
+    return buffer.getvalue()
+
+
+def _check_norm(norm: Mapping[str, Any], embed_dim: int, where: str) -> dict[str, np.ndarray]:
+    """``{"mean", "std"}`` as float32 [E] arrays, or EncoderBundleError naming the problem."""
+    try:
+        mean = np.asarray(norm["mean"], np.float32)
+        std = np.asarray(norm["std"], np.float32)
+    except (KeyError, TypeError, ValueError) as err:
+        raise EncoderBundleError(
+            f"{where}: embedding statistics need 'mean' and 'std' ({err})"
+        ) from None
+    if mean.shape != (embed_dim,) or std.shape != (embed_dim,):
+        raise EncoderBundleError(
+            f"{where}: embedding statistics have shapes {mean.shape}, {std.shape}; the "
+            f"embedding has {embed_dim} dimensions"
+        )
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
+        raise EncoderBundleError(f"{where}: embedding statistics hold NaN, inf or a std <= 0")
+    return {"mean": mean, "std": std}
 
 
 class EncoderBundleError(ValueError):
@@ -72,6 +140,7 @@ def save_bundle(
     image_size: int,
     metadata: Mapping[str, Any] | None = None,
     clip_frames: int = 1,
+    embed_norm: Mapping[str, np.ndarray] | None = None,
 ) -> Path:
     """Writes an encoder bundle atomically (temporary directory + rename).
 
@@ -84,6 +153,9 @@ def save_bundle(
         image_size: backbone input side in pixels.
         metadata: JSON-serialisable extras (task, steps, probe numbers, ...).
         clip_frames: frames per encoder input (1 still frame, 2 previous + current).
+        embed_norm: ``{"mean": [E], "std": [E]}`` (:func:`embedding_statistics` of the raw
+            embeddings): the loaded bundle's ``embed`` then returns ``(x - mean) / std``.
+            None: unnormalised.
 
     Returns:
         The bundle path.
@@ -119,9 +191,20 @@ def save_bundle(
     head_numpy = jax.tree.map(lambda x: np.asarray(x, np.float32), head_params)
     head_bytes = serialization.msgpack_serialize(head_numpy)
     meta["sha256"] = {HEAD_FILE: hashlib.sha256(head_bytes).hexdigest()}
+    norm_bytes = None
+    if embed_norm is not None:
+        try:
+            norm = _check_norm(embed_norm, head.embed_dim(), "save_bundle")
+        except EncoderBundleError as err:
+            raise ValueError(str(err)) from None
+        norm_bytes = _norm_bytes(norm)
+        meta["embed_norm"] = NORM_FILE
+        meta["sha256"][NORM_FILE] = hashlib.sha256(norm_bytes).hexdigest()
     with atomic_directory(path) as tmp:
         vjepa2_io.save(tmp / BACKBONE_DIR, backbone_config, backbone_params)
         (tmp / HEAD_FILE).write_bytes(head_bytes)
+        if norm_bytes is not None:
+            (tmp / NORM_FILE).write_bytes(norm_bytes)
         (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return path
 
@@ -186,6 +269,8 @@ class EncoderBundle:
             2 (clips ``[N, 2, H, W, 3]`` = ``(o_{t-1}, o_t)``).
         params: ``{"backbone": ..., "head": ...}`` device arrays.
         metadata: the bundle's metadata dict.
+        embed_norm: ``{"mean": [E], "std": [E]}`` that ``embed`` standardises with, or None
+            (``embed`` returns the head's pooled output as it is).
     """
 
     def __init__(
@@ -198,6 +283,7 @@ class EncoderBundle:
         metadata: Mapping[str, Any] | None = None,
         path: Path | None = None,
         clip_frames: int = 1,
+        embed_norm: Mapping[str, Any] | None = None,
     ) -> None:
         self.path = path
         self.clip_frames = check_clip_frames(clip_frames, backbone_config.tubelet_size)
@@ -207,6 +293,25 @@ class EncoderBundle:
         self.metadata = dict(metadata or {})
         self.params = jax.tree.map(jnp.asarray, {"backbone": backbone_params, "head": head_params})
         self._embed = jitted_embed_fn(backbone_config, head, self.image_size)
+        self.embed_norm = None
+        self._norm = None
+        if embed_norm is not None:
+            self.embed_norm = _check_norm(embed_norm, head.embed_dim(), "EncoderBundle")
+            self._norm = (jnp.asarray(self.embed_norm["mean"]), jnp.asarray(self.embed_norm["std"]))
+
+    def with_embed_norm(self, embed_norm: Mapping[str, Any] | None) -> EncoderBundle:
+        """The same encoder standardising with ``embed_norm`` (None: unnormalised)."""
+        return EncoderBundle(
+            self.backbone_config,
+            self.params["backbone"],
+            self.head,
+            self.params["head"],
+            self.image_size,
+            metadata=self.metadata,
+            path=self.path,
+            clip_frames=self.clip_frames,
+            embed_norm=embed_norm,
+        )
 
     @property
     def embed_dim(self) -> int:
@@ -232,13 +337,17 @@ class EncoderBundle:
                 ``image_size`` on device when ``H, W`` differ.
 
         Returns:
-            ``[N, embed_dim]`` float32 (a device array; ``np.asarray`` it on the host).
+            ``[N, embed_dim]`` float32 (a device array; ``np.asarray`` it on the host),
+            standardised with :attr:`embed_norm` when the bundle has it.
 
         Raises:
             ValueError: wrong dtype or shape, naming what was expected.
         """
         self._check_frames(frames)
-        return self._embed(self.params, frames)
+        out = self._embed(self.params, frames)
+        if self._norm is not None:
+            out = (out - self._norm[0]) / self._norm[1]
+        return out
 
     def _check_frames(self, frames: Any) -> None:
         """Raises ValueError unless ``frames`` is what :meth:`embed` takes."""
@@ -385,6 +494,7 @@ def load_bundle(path: str | Path) -> EncoderBundle:
             f"{path / BUNDLE_FILE}: embed_dim {embed_dim} disagrees with the head config "
             f"({head.embed_dim()})"
         )
+    embed_norm = _read_norm(path, meta, head.embed_dim())
     return EncoderBundle(
         config,
         backbone_params,
@@ -394,4 +504,32 @@ def load_bundle(path: str | Path) -> EncoderBundle:
         metadata=meta.get("metadata", {}),
         path=path,
         clip_frames=clip_frames,
+        embed_norm=embed_norm,
     )
+
+
+def _read_norm(path: Path, meta: Mapping[str, Any], embed_dim: int) -> dict[str, np.ndarray] | None:
+    """The bundle's embedding statistics (None when bundle.json names none), checked."""
+    name = meta.get("embed_norm")
+    if name is None:
+        return None
+    file = path / str(name)
+    try:
+        data = file.read_bytes()
+    except OSError as err:
+        raise EncoderBundleError(
+            f"{path / BUNDLE_FILE} names embedding statistics {name} but they cannot be read "
+            f"({err}); re-create the bundle"
+        ) from None
+    expected = (meta.get("sha256") or {}).get(str(name))
+    if expected is not None and hashlib.sha256(data).hexdigest() != expected:
+        raise EncoderBundleError(
+            f"{file} does not match its sha256 in bundle.json (damaged or replaced); re-create "
+            "the bundle"
+        )
+    try:
+        with np.load(io.BytesIO(data)) as npz:
+            norm = {key: npz[key] for key in ("mean", "std")}
+    except (OSError, KeyError, ValueError) as err:
+        raise EncoderBundleError(f"{file} is not readable embedding statistics ({err})") from None
+    return _check_norm(norm, embed_dim, str(file))

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from hanoiworld_jax.encoder.bundle import EncoderBundle, save_bundle
+from hanoiworld_jax.encoder.bundle import EncoderBundle, embedding_statistics, save_bundle
 from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import PretrainConfig, resolve_backbone_config
 from hanoiworld_jax.encoder.frames import LABEL_KEYS, FrameSet, collect_frames, load_frame_dir
@@ -423,6 +423,10 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         timings["probe_s"] = time.perf_counter() - t0
     (out / "probe.json").write_text(json.dumps(probe, indent=2) + "\n")
 
+    # Standardise the embedding the agent reads with the training frames' statistics
+    # (embedding_statistics says why); the probe above scored the raw embedding.
+    embed_norm = embedding_statistics(trained.embed_many(train.clips(cfg.clip_frames)))
+
     timings["total_s"] = time.perf_counter() - wall0
     timings["total_cpu_s"] = time.process_time() - cpu0
     meta["timings_s"] = {k: round(v, 1) for k, v in timings.items()}
@@ -447,4 +451,5 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
             "seed": cfg.seed,
         },
         clip_frames=cfg.clip_frames,
+        embed_norm=embed_norm,
     )

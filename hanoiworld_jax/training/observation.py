@@ -47,7 +47,9 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
     from hanoiworld_jax.envs import resolve_task
 
     task = resolve_task(cfg.task).safe_name
-    name = f"{task}_{preset_name}{tag}_clip{clip}_seed{cfg.seed}"
+    # "_std": bundles that standardise their embedding (encoder.bundle.embedding_statistics);
+    # the ones cached before are not reused for new runs (old runs keep reading theirs).
+    name = f"{task}_{preset_name}{tag}_clip{clip}_std_seed{cfg.seed}"
     out_dir = Path("runs") / "encoders" / name
     bundle = out_dir / "bundle"
     if (bundle / "bundle.json").exists():
@@ -126,6 +128,13 @@ def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -
 
     path = Path(bundle_path) if bundle_path is not None else resolve_encoder(cfg)
     bundle = load_bundle(path)
+    if bundle.embed_norm is None and bundle_path is None and cfg.encoder is not None:
+        log.warning(
+            "the encoder bundle %s has no embedding statistics (embed_norm.npz): the agent reads "
+            "its raw embedding, whose dimensions barely vary between frames; train a new one "
+            "with `hanoiworld pretrain-encoder` (README, 'Deviations from the paper')",
+            path,
+        )
     return Observation(
         "embed",
         ((bundle.embed_dim,), np.float16),

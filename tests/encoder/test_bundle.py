@@ -144,6 +144,67 @@ def test_bundle__round_trip_gives_identical_embeddings(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"]
 
 
+def test_embedding_statistics__standardise_and_floor_a_constant_dimension():
+    rng = np.random.default_rng(0)
+    x = np.stack([0.9 + 0.03 * rng.normal(size=500), np.full(500, 2.0)], axis=1)
+    stats = bundle_lib.embedding_statistics(x)
+    np.testing.assert_allclose(stats["mean"], [x[:, 0].mean(), 2.0], rtol=1e-6)
+    np.testing.assert_allclose(stats["std"][0], x[:, 0].std(), rtol=1e-5)
+    # The constant dimension's std is floored at 1% of the median std, not 0.
+    assert stats["std"][1] == pytest.approx(0.01 * np.median(x.std(axis=0)), rel=1e-5)
+    with pytest.raises(ValueError, match="N >= 2"):
+        bundle_lib.embedding_statistics(x[:1])
+    with pytest.raises(ValueError, match="NaN"):
+        bundle_lib.embedding_statistics(np.full((3, 2), np.nan))
+
+
+def test_bundle__embed_norm_round_trip_standardises(tmp_path):
+    backbone, head = _parts()
+    raw = bundle_lib.EncoderBundle(DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    frames = _frames(6)
+    norm = bundle_lib.embedding_statistics(np.asarray(raw.embed(frames)))
+    path = bundle_lib.save_bundle(
+        tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64, embed_norm=norm
+    )
+    assert (path / bundle_lib.NORM_FILE).is_file()
+    loaded = bundle_lib.load_bundle(path)
+    out = np.asarray(loaded.embed(frames))
+    np.testing.assert_allclose(out, (np.asarray(raw.embed(frames)) - norm["mean"]) / norm["std"],
+                               rtol=1e-5, atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(out.mean(axis=0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(out.std(axis=0), 1.0, rtol=1e-3)
+    # A bundle without statistics (written before they existed) embeds unnormalised.
+    plain = bundle_lib.save_bundle(tmp_path / "p", DEBUG_BACKBONE, backbone, HEAD, head, 64)
+    assert bundle_lib.load_bundle(plain).embed_norm is None
+    assert not (plain / bundle_lib.NORM_FILE).exists()
+
+
+def test_bundle__bad_embed_norm_is_named(tmp_path):
+    backbone, head = _parts()
+    norm = {"mean": np.zeros(32, np.float32), "std": np.ones(32, np.float32)}
+    with pytest.raises(ValueError, match="32 dimensions"):
+        bundle_lib.save_bundle(
+            tmp_path / "x", DEBUG_BACKBONE, backbone, HEAD, head, 64,
+            embed_norm={"mean": np.zeros(5), "std": np.ones(5)},
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="std <= 0"):
+        bundle_lib.save_bundle(
+            tmp_path / "x", DEBUG_BACKBONE, backbone, HEAD, head, 64,
+            embed_norm={"mean": np.zeros(32), "std": np.zeros(32)},
+        )  # fmt: skip
+    path = bundle_lib.save_bundle(
+        tmp_path / "b", DEBUG_BACKBONE, backbone, HEAD, head, 64, embed_norm=norm
+    )
+    data = bytearray((path / bundle_lib.NORM_FILE).read_bytes())
+    data[-20] ^= 0x01
+    (path / bundle_lib.NORM_FILE).write_bytes(data)
+    with pytest.raises(bundle_lib.EncoderBundleError, match="embed_norm.npz does not match"):
+        bundle_lib.load_bundle(path)
+    (path / bundle_lib.NORM_FILE).unlink()
+    with pytest.raises(bundle_lib.EncoderBundleError, match="cannot be read"):
+        bundle_lib.load_bundle(path)
+
+
 def test_load_bundle__missing_path_names_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="pretrain-encoder"):
         bundle_lib.load_bundle(tmp_path / "nope")

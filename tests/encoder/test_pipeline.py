@@ -71,7 +71,12 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     cfg, bundle = run
     out = cfg.out_dir
     assert bundle == out / "bundle"
-    assert {p.name for p in bundle.iterdir()} == {"bundle.json", "backbone", "head.msgpack"}
+    assert {p.name for p in bundle.iterdir()} == {
+        "bundle.json",
+        "backbone",
+        "head.msgpack",
+        "embed_norm.npz",
+    }
     for png in ("curves.png", "curves_backbone.png"):
         image = iio.imread(out / png)
         assert image.ndim == 3 and image.shape[0] > 100
@@ -103,6 +108,16 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     assert encoder.clip_frames == cfg.clip_frames == 2  # the default: (o_{t-1}, o_t) clips
     embeddings = encoder.embed_many(fake_road_frames(3, seed=1).clips(encoder.clip_frames))
     assert embeddings.shape == (3, 64) and np.isfinite(embeddings).all()
+    # The agent reads the embedding standardised with the training frames' statistics.
+    assert encoder.embed_norm is not None
+    # (its statistics are the training split's; these are all 96 frames of the run.)
+    standardised = encoder.embed_many(fake_road_frames(96, seed=0).clips(encoder.clip_frames))
+    assert float(np.abs(standardised.mean(axis=0)).max()) < 0.5
+    assert 0.7 < float(np.median(standardised.std(axis=0))) < 1.3
+    raw = encoder.with_embed_norm(None).embed_many(fake_road_frames(3, seed=1).clips(2))
+    np.testing.assert_allclose(
+        embeddings, (raw - encoder.embed_norm["mean"]) / encoder.embed_norm["std"], atol=1e-4
+    )
 
 
 def test_pretrain_encoder__both_stage_losses_fall(run):
