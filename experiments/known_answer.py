@@ -2,13 +2,14 @@
 
     python experiments/known_answer.py --out runs/known_answer [--agents vqvae] [--tasks ...]
 
-Each run is the command a user types to check learning on a task in a minute or two (the
-``debug`` sizes, 800 env steps, one update per env step, learning rates raised as in
-``tests/test_learning.py``), e.g.::
+Each run is the command a user types to check learning on a task in a minute or two
+(:mod:`hanoiworld_jax.training.known_answer`'s settings, the ones ``tests/test_learning.py``
+asserts), e.g.::
 
-    hanoiworld train --agent vqvae --task hanoiworld/delayed --preset debug --env-steps 800 \\
-        --train-ratio 16 --eval-episodes 20 --checkpoint-every 100000 \\
-        --vqvae-config.wm-lr 1e-3 --vqvae-config.policy-lr 3e-4
+    hanoiworld train --agent hanoiworld --task hanoiworld/delayed --preset debug \\
+        --env-steps 800 --train-ratio 128.0 --eval-episodes 20 --checkpoint-every 100000 \\
+        --agent-config.world-model.lr 0.001 --agent-config.actor-critic.actor-lr 0.001 \\
+        --agent-config.actor-critic.critic-lr 0.001 --agent-config.batch-size 16
 
 and the table compares each run's greedy return on 20 held-out episodes with the task's
 optimal and uniform-policy returns (a run "learns" at >= max(0.75 x optimal, uniform + margin),
@@ -26,42 +27,22 @@ from pathlib import Path
 import gymnasium
 
 import hanoiworld_jax.envs  # noqa: F401  (registers the toy ids)
-
-LEARNING_FLAGS = {
-    "hanoiworld": [
-        "--agent-config.world-model.lr", "1e-3",
-        "--agent-config.actor-critic.actor-lr", "1e-3",
-        "--agent-config.actor-critic.critic-lr", "1e-3",
-    ],
-    "dreamerv3": [
-        "--agent-config.world-model.lr", "1e-3",
-        "--agent-config.actor-critic.actor-lr", "1e-3",
-        "--agent-config.actor-critic.critic-lr", "1e-3",
-    ],
-    "vqvae": ["--vqvae-config.wm-lr", "1e-3", "--vqvae-config.policy-lr", "3e-4"],
-}  # fmt: skip
-"""Per agent: the overrides of tests/test_learning.py's LEARNING, as command-line flags."""
-BASE_FLAGS = [
-    "--preset", "debug", "--env-steps", "800", "--train-ratio", "16", "--eval-episodes", "20",
-    "--checkpoint-every", "100000", "--no-progress",
-]  # fmt: skip
-MARGIN = {"hanoiworld/delayed": 0.5, "hanoiworld/bandit": 1.0}
-FRACTION = 0.75
+from hanoiworld_jax.training import known_answer
 
 
 def run_one(agent: str, task: str, out: Path, seed: int) -> dict:
     run_dir = out / f"{agent}_{task.replace('/', '-')}_seed{seed}"
     summary_path = run_dir / "eval" / "summary.json"
     if not summary_path.exists():
-        cmd = [sys.executable, "-m", "hanoiworld_jax.cli", "train", "--agent", agent, "--task",
-               task, "--seed", str(seed), "--run-dir", str(run_dir), *BASE_FLAGS,
-               *LEARNING_FLAGS[agent]]  # fmt: skip
+        cmd = [sys.executable, "-m", "hanoiworld_jax.cli", "train", "--seed", str(seed),
+               "--run-dir", str(run_dir), "--no-progress",
+               *known_answer.cli_args(agent, task)]  # fmt: skip
         print(" ".join(cmd[2:]), flush=True)
         subprocess.run(cmd, check=True, cwd=out)
     summary = json.loads(summary_path.read_text())
     env = gymnasium.make(task).unwrapped
     achieved = summary["reward"]["mean"]
-    want = max(FRACTION * env.optimal_return, env.uniform_return + MARGIN[task])
+    want = known_answer.bar(task)
     return {
         "agent": agent,
         "task": task,
@@ -77,8 +58,8 @@ def run_one(agent: str, task: str, out: Path, seed: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/known_answer"))
-    parser.add_argument("--agents", nargs="+", default=list(LEARNING_FLAGS))
-    parser.add_argument("--tasks", nargs="+", default=list(MARGIN))
+    parser.add_argument("--agents", nargs="+", default=list(known_answer.LEARNING))
+    parser.add_argument("--tasks", nargs="+", default=list(known_answer.TASKS))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
