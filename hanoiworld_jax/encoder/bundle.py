@@ -66,7 +66,8 @@ def embedding_statistics(embeddings: np.ndarray) -> dict[str, np.ndarray]:
     highway-fast and roundabout-fast bundles: per-dimension std 0.03 around means of
     magnitude 0.93), so the RSSM's posterior, whose first layer mixes the embedding with h
     before a layer norm, and the embedding decoder's squared error saw almost none of what
-    changes between frames; the world model then learned neither rewards nor crashes.
+    changes between frames (on the toy bandit the reward head's correlation with the observed
+    reward was 0.16 raw, 0.70 standardised; README, "Deviations from the paper").
     Standardised, every dimension varies by about 1, as DreamerV3's vector inputs do.
 
     Args:

@@ -6,11 +6,12 @@ per env step (``train_ratio = B * T``), :data:`ENV_STEPS` env steps per task, an
 greedy evaluation on held-out seeds must reach (:func:`bar`).
 
 Measured (issue 16; 2-core CPU, seed 0, 20 held-out episodes): at the debug preset's B2 x T8
-no RSSM agent learned either task in 760 updates (the batch is too noisy: hanoiworld's greedy
-return on the bandit 1.2 of 4); at B16 x T8 hanoiworld returns 0.9 on the delayed task (800
-env steps) and 4.0 on the bandit (1200 env steps); dreamerv3 at B16 learned two of the
-bandit's three contexts (2.8) in 760 updates but costs about 0.25 s per update there (its
-CNN), several minutes a run, so it is not in CI.
+no RSSM agent learned either task in 760 updates (the batch is too noisy; dreamerv3 1.25 of 4
+on the bandit); at B16 x T8 dreamerv3 learned two of the bandit's three contexts (2.8) but
+costs about 0.25 s per update there (its CNN), several minutes a run, so it is not in CI;
+hanoiworld at B16 returns 1.2 on the bandit with a raw embedding and, with the standardised
+one (:func:`hanoiworld_jax.encoder.bundle.embedding_statistics`), 0.9 on the delayed task (800
+env steps) and 4.0 on the bandit (1200 env steps).
 """
 
 from __future__ import annotations
