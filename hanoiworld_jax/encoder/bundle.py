@@ -9,9 +9,9 @@ Layout of a bundle directory::
                        "sha256": {"head.msgpack": hex}}
       backbone/       the frozen backbone, written by hanoiworld_jax.vjepa2.save
       head.msgpack    the student head's parameters (bottleneck, spatial predictor, mask token)
-      embed_norm.npz  optional: per-dimension mean and std of the embedding (bundle.json then
-                      has "embed_norm": "embed_norm.npz" and its sha256); ``embed`` returns
-                      the standardised embedding (x - mean) / std
+      embed_norm.msgpack  optional: per-dimension mean and std of the embedding (bundle.json
+                      then has "embed_norm": "embed_norm.msgpack" and its sha256); ``embed``
+                      returns the standardised embedding (x - mean) / std
 
 It is written into a temporary sibling directory and renamed into place, so a crash never leaves
 a half-written bundle; ``bundle.json`` (and the backbone's ``config.json``) hold a sha256 of each
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -50,7 +49,7 @@ BUNDLE_VERSION = 1
 BUNDLE_FILE = "bundle.json"
 BACKBONE_DIR = "backbone"
 HEAD_FILE = "head.msgpack"
-NORM_FILE = "embed_norm.npz"
+NORM_FILE = "embed_norm.msgpack"
 """Optional: the per-dimension mean and std that standardise the embedding (see
 :func:`embedding_statistics`); a bundle without it embeds unnormalised (bundles written before
 the file existed, and runs trained on them, keep their behaviour)."""
@@ -88,14 +87,6 @@ def embedding_statistics(embeddings: np.ndarray) -> dict[str, np.ndarray]:
         "mean": x.mean(axis=0).astype(np.float32),
         "std": np.maximum(std, floor).astype(np.float32),
     }
-
-
-def _norm_bytes(norm: Mapping[str, np.ndarray]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(
-        buffer, mean=np.asarray(norm["mean"], np.float32), std=np.asarray(norm["std"], np.float32)
-    )
-    return buffer.getvalue()
 
 
 def _check_norm(norm: Mapping[str, Any], embed_dim: int, where: str) -> dict[str, np.ndarray]:
@@ -198,7 +189,7 @@ def save_bundle(
             norm = _check_norm(embed_norm, head.embed_dim(), "save_bundle")
         except EncoderBundleError as err:
             raise ValueError(str(err)) from None
-        norm_bytes = _norm_bytes(norm)
+        norm_bytes = serialization.msgpack_serialize(norm)
         meta["embed_norm"] = NORM_FILE
         meta["sha256"][NORM_FILE] = hashlib.sha256(norm_bytes).hexdigest()
     with atomic_directory(path) as tmp:
@@ -510,27 +501,16 @@ def load_bundle(path: str | Path) -> EncoderBundle:
 
 
 def _read_norm(path: Path, meta: Mapping[str, Any], embed_dim: int) -> dict[str, np.ndarray] | None:
-    """The bundle's embedding statistics (None when bundle.json names none), checked."""
-    name = meta.get("embed_norm")
-    if name is None:
+    """The bundle's embedding statistics (None when bundle.json names none), checked like the
+    head's parameters (present, sha256, shapes) and then for finite, positive stds."""
+    if meta.get("embed_norm") is None:
         return None
-    file = path / str(name)
-    try:
-        data = file.read_bytes()
-    except OSError as err:
-        raise EncoderBundleError(
-            f"{path / BUNDLE_FILE} names embedding statistics {name} but they cannot be read "
-            f"({err}); re-create the bundle"
-        ) from None
-    expected = (meta.get("sha256") or {}).get(str(name))
-    if expected is not None and hashlib.sha256(data).hexdigest() != expected:
-        raise EncoderBundleError(
-            f"{file} does not match its sha256 in bundle.json (damaged or replaced); re-create "
-            "the bundle"
-        )
-    try:
-        with np.load(io.BytesIO(data)) as npz:
-            norm = {key: npz[key] for key in ("mean", "std")}
-    except (OSError, KeyError, ValueError) as err:
-        raise EncoderBundleError(f"{file} is not readable embedding statistics ({err})") from None
-    return _check_norm(norm, embed_dim, str(file))
+    shape = jax.ShapeDtypeStruct((embed_dim,), jnp.float32)
+    norm = vjepa2_io.read_param_file(
+        path / NORM_FILE,
+        {"mean": shape, "std": shape},
+        meta.get("sha256"),
+        error=EncoderBundleError,
+        against=f"the embedding's {embed_dim} dimensions",
+    )
+    return _check_norm(norm, embed_dim, str(path / NORM_FILE))

@@ -130,8 +130,8 @@ def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -
     bundle = load_bundle(path)
     if bundle.embed_norm is None and bundle_path is None and cfg.encoder is not None:
         log.warning(
-            "the encoder bundle %s has no embedding statistics (embed_norm.npz): the agent reads "
-            "its raw embedding, whose dimensions barely vary between frames; train a new one "
+            "the encoder bundle %s has no embedding statistics (embed_norm.msgpack): the agent "
+            "reads its raw embedding, whose dimensions barely vary between frames; train a new one "
             "with `hanoiworld pretrain-encoder` (README, 'Deviations from the paper')",
             path,
         )

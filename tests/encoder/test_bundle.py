@@ -198,10 +198,10 @@ def test_bundle__bad_embed_norm_is_named(tmp_path):
     data = bytearray((path / bundle_lib.NORM_FILE).read_bytes())
     data[-20] ^= 0x01
     (path / bundle_lib.NORM_FILE).write_bytes(data)
-    with pytest.raises(bundle_lib.EncoderBundleError, match="embed_norm.npz does not match"):
+    with pytest.raises(bundle_lib.EncoderBundleError, match="embed_norm.msgpack fails its sha256"):
         bundle_lib.load_bundle(path)
     (path / bundle_lib.NORM_FILE).unlink()
-    with pytest.raises(bundle_lib.EncoderBundleError, match="cannot be read"):
+    with pytest.raises(bundle_lib.EncoderBundleError, match="embed_norm.msgpack is missing"):
         bundle_lib.load_bundle(path)
 
 

@@ -75,7 +75,7 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
         "bundle.json",
         "backbone",
         "head.msgpack",
-        "embed_norm.npz",
+        "embed_norm.msgpack",
     }
     for png in ("curves.png", "curves_backbone.png"):
         image = iio.imread(out / png)
