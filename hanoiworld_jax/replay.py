@@ -287,14 +287,21 @@ class TransitionQueue:
         """Bytes reserved by the ring buffers (the full capacity, filled or not)."""
         return int(sum(array.nbytes for array in self._data.values()))
 
-    def sample(self, batch_size: int, length: int) -> Batch:
+    def sample(self, batch_size: int, length: int, terminal_fraction: float = 0.0) -> Batch:
         """Samples windows of consecutive steps, uniformly over all valid windows.
 
         Windows are drawn with replacement; each lies inside one stream's stored steps.
+        With ``terminal_fraction > 0``, ``round(terminal_fraction * B)`` of the windows (the
+        first rows) are instead drawn among the windows that contain a terminal step: a stored
+        terminal step uniformly, then a window holding it uniformly (so the crash sits anywhere
+        in the window). Crashes are 1-2 % of a driving replay; without this a batch of B16 x T32
+        holds about 5 of them and a short run's reward and continue heads never learn them.
+        When no terminal step is stored yet, every window is uniform.
 
         Args:
             batch_size: B, windows per batch.
             length: T, steps per window.
+            terminal_fraction: share of the windows that contain a terminal step, in [0, 1].
 
         Returns:
             One ``[B, T, ...]`` array per key (``frame: [B, T, 64, 64, 3] uint8``,
@@ -303,6 +310,8 @@ class TransitionQueue:
         """
         if batch_size < 1 or length < 1:
             raise ValueError(f"batch_size and length must be >= 1, got {batch_size}, {length}.")
+        if not 0.0 <= terminal_fraction <= 1.0:
+            raise ValueError(f"terminal_fraction must be in [0, 1], got {terminal_fraction}.")
         if length > self.stream_capacity:
             raise ValueError(
                 f"length {length} exceeds the per-stream capacity {self.stream_capacity} "
@@ -317,15 +326,42 @@ class TransitionQueue:
                     f"too few steps to sample windows of length {length}: streams hold "
                     f"{stored.tolist()} steps; collect more before sampling."
                 )
+            n_terminal = int(round(terminal_fraction * batch_size))
+            stream_t, start_t = (
+                self._terminal_windows(n_terminal, length, stored)
+                if n_terminal
+                else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            )
             # One uniform draw over the concatenation of every stream's windows.
-            flat = self._rng.integers(0, total, size=batch_size)
+            flat = self._rng.integers(0, total, size=batch_size - len(stream_t))
             ends = np.cumsum(windows)
             stream = np.searchsorted(ends, flat, side="right")
             offset = flat - (ends - windows)[stream]
             start = self._count[stream] - stored[stream] + offset
+            stream = np.concatenate([stream_t, stream])
+            start = np.concatenate([start_t, start])
             positions = (start[:, None] + np.arange(length)) % self.stream_capacity
             rows = stream[:, None]
             return {key: array[rows, positions] for key, array in self._data.items()}
+
+    def _terminal_windows(
+        self, n: int, length: int, stored: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` windows holding a terminal step: (stream [n], logical start index [n]); empty
+        arrays when no stream long enough for a window holds a terminal step. Lock held."""
+        terminal = self._data["is_terminal"]
+        # Streams too short for one window cannot give one; unfilled ring slots are False.
+        rows, ring = np.nonzero(terminal & (stored >= length)[:, None])
+        if len(rows) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        oldest = self._count[rows] - stored[rows]
+        step = oldest + (ring - oldest) % self.stream_capacity  # logical index of the step
+        pick = self._rng.integers(0, len(rows), size=n)
+        rows, step, oldest = rows[pick], step[pick], oldest[pick]
+        low = np.maximum(oldest, step - length + 1)
+        high = np.minimum(step, self._count[rows] - length)  # inclusive: window inside stored
+        start = low + (self._rng.random(n) * (high - low + 1)).astype(np.int64)
+        return rows.astype(np.int64), start
 
     # ---------------------------------------------------------------------------- save/load
 
@@ -442,6 +478,8 @@ class Prefetcher:
         depth: batches kept ready.
         transform: optional function applied to each batch in the thread (e.g. a
             ``jax.device_put``), so that work also overlaps the learner's step.
+        terminal_fraction: share of each batch's windows that hold a terminal step
+            (:meth:`TransitionQueue.sample`).
 
     An exception in the thread (for example too few steps to sample) is re-raised by the next
     :meth:`next` call; the thread then stops.
@@ -454,6 +492,7 @@ class Prefetcher:
         length: int,
         depth: int = 2,
         transform: Callable[[Batch], Any] | None = None,
+        terminal_fraction: float = 0.0,
     ):
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}.")
@@ -461,6 +500,7 @@ class Prefetcher:
         self._batch_size = batch_size
         self._length = length
         self._transform = transform
+        self._terminal_fraction = terminal_fraction
         self._ready: queue_lib.Queue = queue_lib.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._failed: BaseException | None = None
@@ -480,7 +520,9 @@ class Prefetcher:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                batch = self._queue.sample(self._batch_size, self._length)
+                batch = self._queue.sample(
+                    self._batch_size, self._length, self._terminal_fraction
+                )
                 if self._transform is not None:
                     batch = self._transform(batch)
                 if not self._put(batch):

@@ -84,6 +84,7 @@ def test_cli__evaluate_twice_gives_identical_records(tmp_path):
         (("train", "--task", "moon", "--preset", "debug"), "unknown task"),
         (("train", "--preset", "debug", "--encoder", "/nonexistent/bundle"), "does not exist"),
         (("train", "--agent", "vqvae", "--action", "continuous"), "discrete actions only"),
+        (("train", "--preset", "debug", "--terminal-fraction", "1.5"), "terminal_fraction"),
         (("convert-vjepa2", "/nonexistent.pt", "/tmp/out-never"), "nonexistent"),
     ],
 )

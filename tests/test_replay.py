@@ -99,6 +99,59 @@ def test_queue__sampling_is_deterministic_given_the_seed():
     assert not np.array_equal(np.stack(draws[0]), np.stack(draws[2]))
 
 
+def _with_terminals(queue: TransitionQueue, steps_per_stream: int, terminal: set) -> None:
+    """Fills every stream; the (stream, index) pairs in ``terminal`` are terminal steps."""
+    for index in range(steps_per_stream):
+        for stream in range(queue.num_streams):
+            values = step(stream, index)
+            values["is_terminal"] = values["is_last"] = (stream, index) in terminal
+            queue.add(values, stream)
+
+
+def test_queue__terminal_fraction_puts_a_terminal_step_in_that_share_of_windows():
+    queue = make_queue(capacity=400, num_streams=2, seed=5)
+    _with_terminals(queue, 200, {(0, 7), (1, 150)})  # 2 terminal steps of 400
+    batch = queue.sample(64, 8, terminal_fraction=0.25)
+    holds = batch["is_terminal"].any(axis=1)
+    assert holds[:16].all()  # round(0.25 * 64) windows, the first rows
+    assert holds[16:].mean() < 0.2  # the rest uniform: about 2 * 8 / 386 of windows
+    # Still consecutive steps of one stream; the terminal lands at every position over many draws.
+    value = batch["action"]
+    np.testing.assert_array_equal(np.diff(value, axis=1), 1)
+    positions = set()
+    for _ in range(50):
+        rows = queue.sample(16, 8, terminal_fraction=1.0)["is_terminal"]
+        assert rows.any(axis=1).all()
+        positions |= set(np.nonzero(rows)[1].tolist())
+    assert positions == set(range(8))
+
+
+def test_queue__terminal_windows_stay_inside_the_stored_steps_after_eviction():
+    queue = make_queue(capacity=20, num_streams=1, seed=1)
+    # 30 steps into a ring of 20: indices 10..29 stored; the terminal at 3 was evicted, the one
+    # at 11 lies at the oldest edge, the one at 28 near the newest.
+    _with_terminals(queue, 30, {(0, 3), (0, 11), (0, 28)})
+    for _ in range(100):
+        batch = queue.sample(4, 6, terminal_fraction=1.0)
+        first = batch["action"][:, 0]
+        assert (first >= 10).all() and (first + 5 <= 29).all()
+        assert batch["is_terminal"].any(axis=1).all()
+
+
+def test_queue__terminal_fraction_without_terminals_or_zero_samples_uniformly():
+    with_fraction, plain = make_queue(seed=2), make_queue(seed=2)
+    fill(with_fraction, 6)
+    fill(plain, 6)
+    # No terminal stored: every window uniform (no error). Fraction 0: the same draws as before.
+    assert with_fraction.sample(5, 3, terminal_fraction=0.5)["action"].shape == (5, 3)
+    a, b = make_queue(seed=4), make_queue(seed=4)
+    _with_terminals(a, 6, {(0, 2)})
+    _with_terminals(b, 6, {(0, 2)})
+    np.testing.assert_array_equal(a.sample(7, 3, 0.0)["action"], b.sample(7, 3)["action"])
+    with pytest.raises(ValueError, match="terminal_fraction"):
+        a.sample(2, 3, terminal_fraction=1.5)
+
+
 def test_queue__too_few_steps_raise_clear_errors():
     queue = make_queue(capacity=12, num_streams=2)
     fill(queue, 2)

@@ -65,6 +65,9 @@ class RunPreset:
     learning curve (``kind: "eval"`` records in metrics.jsonl, ``learning_curve.png``)."""
     curve_episodes: int = 4
     """Episodes of each evaluation during training (fixed seeds from ``curve_seed``)."""
+    terminal_fraction: float = 0.0
+    """Share of each replayed batch's windows drawn among those holding a terminal step (a
+    crash); 0 is DreamerV3's uniform replay (``TransitionQueue.sample``)."""
 
 
 RUN_PRESETS: dict[str, RunPreset] = {
@@ -158,6 +161,9 @@ class TrainConfig:
     """Override the preset's random warm-up env steps."""
     train_ratio: float | None = None
     """Override the preset's replayed steps per env step."""
+    terminal_fraction: float | None = None
+    """Override the preset's share of each replayed batch's windows that hold a terminal
+    step (crash-window oversampling, in [0, 1])."""
     num_envs: int | None = None
     """Override the preset's number of parallel envs."""
     eval_episodes: int | None = None
@@ -215,6 +221,11 @@ class TrainConfig:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.train_ratio is not None and not self.train_ratio > 0:
             raise ValueError(f"train_ratio must be > 0, got {self.train_ratio}")
+        if self.terminal_fraction is not None and not 0.0 <= self.terminal_fraction <= 1.0:
+            raise ValueError(
+                f"terminal_fraction must be in [0, 1] (a share of the batch), got "
+                f"{self.terminal_fraction}"
+            )
         if self.keep_checkpoints < 1:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.resume and self.run_dir is None:
@@ -253,6 +264,7 @@ class TrainConfig:
                 "checkpoint_every",
                 "eval_every",
                 "curve_episodes",
+                "terminal_fraction",
             )
             if getattr(self, name) is not None
         }

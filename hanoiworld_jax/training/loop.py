@@ -645,7 +645,9 @@ def update_phase(run: Run) -> None:
     counters, timings = run.counters, run.timings
     batch_size, seq_len = run.agent.cfg.batch_size, run.agent.cfg.seq_len
     t0 = time.perf_counter()
-    with Prefetcher(run.queue, batch_size, seq_len, depth=2) as prefetch:
+    with Prefetcher(
+        run.queue, batch_size, seq_len, depth=2, terminal_fraction=run.sched.terminal_fraction
+    ) as prefetch:
         timings["sample"] += time.perf_counter() - t0
         while counters.updates < target:
             t1 = time.perf_counter()
