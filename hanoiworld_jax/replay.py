@@ -520,9 +520,7 @@ class Prefetcher:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                batch = self._queue.sample(
-                    self._batch_size, self._length, self._terminal_fraction
-                )
+                batch = self._queue.sample(self._batch_size, self._length, self._terminal_fraction)
                 if self._transform is not None:
                     batch = self._transform(batch)
                 if not self._put(batch):
