@@ -6,8 +6,10 @@
 Budgets (hanoiworld_jax.grid.BUDGETS): ``cpu`` (highway-fast, merge-fast, roundabout-fast;
 quick sizes; 1500 env steps (300 random) and train ratio 32 for every agent; 3 seeds; 34 evaluation
 episodes per seed),
-``paper`` (highway, merge, roundabout; paper sizes; 100k env steps for DreamerV3 and VQ-VAE,
-5000 for HanoiWorld; 100 evaluation episodes; meant for a GPU), ``smoke`` (a minute).
+``quick`` (the same tasks; the quick preset's own schedule, 4000 env steps at train ratio 128;
+3 seeds; 50 evaluation episodes per seed), ``paper`` (highway, merge, roundabout; paper sizes;
+100k env steps for DreamerV3 and VQ-VAE, 5000 for HanoiWorld; 100 evaluation episodes; meant
+for a GPU), ``smoke`` (a minute).
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
 kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
 """

@@ -16,8 +16,10 @@ Runs are resumable: a finished run (``eval/summary.json``) is skipped, an interr
 continues from its checkpoint. A failing run is reported and the others go on.
 
 Budgets (:data:`BUDGETS`): ``cpu`` (fast tasks, quick sizes, a reduced budget equal for all
-agents) finishes in a few hours on 2 cores; ``paper`` is the paper's (full tasks, 100k env
-steps for the baselines and 5000 for HanoiWorld, 100 evaluation episodes), for a GPU;
+agents) finishes in a few hours on 2 cores; ``quick`` is the quick preset's whole schedule on
+the fast tasks (the learning issue's table: 3 seeds, 50 held-out episodes each); ``paper`` is
+the paper's (full tasks, 100k env steps for the baselines and 5000 for HanoiWorld, 100
+evaluation episodes), for a GPU;
 ``smoke`` proves the pipeline in a minute.
 """
 
@@ -108,6 +110,15 @@ BUDGETS: dict[str, Budget] = {
         eval_episodes=34,
         warmup_steps=300,
         train_ratio=32.0,
+    ),
+    # The learning issue's table: the quick preset's own schedule (4000 env steps, train ratio
+    # 128, evaluation during training) and its 50 held-out episodes per seed, 3 seeds. About
+    # 15-25 min per HanoiWorld run with two side by side on 2 cores.
+    "quick": Budget(
+        tasks=("highway-fast", "merge-fast", "roundabout-fast"),
+        preset="quick",
+        env_steps={"*": 4000},
+        eval_episodes=50,
     ),
     # The paper's budgets (its section on training): 100k env steps for DreamerV3 and VQ-VAE,
     # 5000 for HanoiWorld; 100 evaluation episodes. Meant for a GPU.

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hanoiworld_jax import grid
+from hanoiworld_jax.training.config import RUN_PRESETS
 
 BUDGET = grid.Budget(
     tasks=("highway-fast", "merge-fast"), preset="debug", env_steps={"*": 40}, eval_episodes=2,
@@ -85,6 +86,13 @@ def test_budgets__paper_uses_the_papers_step_budgets():
     cpu = grid.BUDGETS["cpu"]
     assert len({cpu.steps_for(a) for a in grid.AGENTS}) == 1  # equal for every agent
     assert len(cpu.seeds) >= 3 and len(cpu.seeds) * cpu.eval_episodes >= 100
+    # The learning issue's table: the quick preset's own schedule, 3 seeds x 50 episodes.
+    quick = grid.BUDGETS["quick"]
+    config = grid.train_config(grid.RunSpec("hanoiworld", "merge-fast", 1), quick, Path("g"))
+    schedule, preset = config.schedule, RUN_PRESETS["quick"]
+    assert (schedule.env_steps, schedule.train_ratio) == (preset.env_steps, preset.train_ratio)
+    assert schedule.eval_every == preset.eval_every > 0
+    assert quick.seeds == (0, 1, 2) and quick.eval_episodes == 50
 
 
 def test_run_grid__rejects_unknown_agent(tmp_path):
