@@ -294,9 +294,10 @@ class TransitionQueue:
         With ``terminal_fraction > 0``, ``round(terminal_fraction * B)`` of the windows (the
         first rows) are instead drawn among the windows that contain a terminal step: a stored
         terminal step uniformly, then a window holding it uniformly (so the crash sits anywhere
-        in the window). Crashes are 1-2 % of a driving replay; without this a batch of B16 x T32
-        holds about 5 of them and a short run's reward and continue heads never learn them.
-        When no terminal step is stored yet, every window is uniform.
+        in the window). Measured on highway-fast's quick replay (4000 steps, 54 terminal): uniform
+        B16 x T32 windows already hold a terminal step in 36 % of windows (6.9 terminal steps per
+        batch), 0.25 gives 52 % (10.3), 1.0 all (21); it matters more for short windows or long
+        episodes. When no terminal step is stored yet, every window is uniform.
 
         Args:
             batch_size: B, windows per batch.

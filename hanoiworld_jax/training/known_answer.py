@@ -12,8 +12,7 @@ costs about 0.25 s per update there (its CNN), several minutes a run, so it is n
 the delayed task (B16, 760 updates, 336 s) it ends at -0.10 with actor lr 1e-3 and 3e-4 alike:
 its posterior predicts the rewards (correlation 0.96 on replay) but its prior does not, so the
 imagined final reward is about 0 under either action and the actor picks one lane whatever the
-cue;
-hanoiworld at B16 returns 1.2 on the bandit with a raw embedding and, with the standardised
+cue. hanoiworld at B16 returns 1.2 on the bandit with a raw embedding and, with the standardised
 one (:func:`hanoiworld_jax.encoder.bundle.embedding_statistics`), 0.9 on the delayed task (800
 env steps) and 4.0 on the bandit (1200 env steps).
 """
