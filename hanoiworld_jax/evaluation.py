@@ -29,7 +29,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -103,6 +103,13 @@ class EvalConfig:
     """Render frames; default: only when the policy needs them or a video is recorded."""
     run_dir: Path | None = None
     """Evaluate the trained agent of this run directory instead of a scripted policy."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the episodes run: local (one env in this process) or ray (spread over
+    --ray-workers actors, the same records; needs pip install -e '.[ray]')."""
+    ray_address: str | None = None
+    """With --backend ray: a running cluster's address; default: start a local one."""
+    ray_workers: int = 2
+    """With --backend ray: evaluation actors (one CPU each)."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -115,6 +122,12 @@ class EvalConfig:
             raise ValueError(f"action must be 'discrete' or 'continuous', got {self.action!r}")
         if self.video_format not in ("mp4", "gif"):
             raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
+        if self.backend != "ray" and self.ray_address is not None:
+            raise ValueError("--ray-address needs --backend ray")
+        if self.ray_workers < 1:
+            raise ValueError(f"ray_workers must be >= 1, got {self.ray_workers}")
 
     @property
     def out_dir(self) -> Path:
@@ -274,6 +287,7 @@ def run_evaluation(
     needs_frames: bool = False,
     progress: Callable[[int, EpisodeRecord], None] | None = None,
     env_factory: Callable[..., Any] | None = None,
+    episode_runner: Callable[..., Iterable[tuple[EpisodeRecord, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Runs ``cfg.episodes`` episodes and writes episodes.jsonl, summary.json, summary.md.
 
@@ -285,6 +299,10 @@ def run_evaluation(
         progress: called after each episode with ``(index, record)``.
         env_factory: builds the env as ``make_task_env`` does (tests pass a fake); default: any
             ``--task`` (:func:`hanoiworld_jax.envs.make_task_env`).
+        episode_runner: runs the episodes elsewhere (the Ray backend):
+            ``(items [(index, seed, video)], render) -> [(record, frames or None)]`` in index
+            order, each record what :func:`run_episode` gives for that seed; ``policy`` and
+            ``env_factory`` are then only checked here, not used.
 
     Returns:
         The summary dict (also written to ``out_dir/summary.json``).
@@ -294,6 +312,8 @@ def run_evaluation(
             ``random`` on a task that is not a driving task.
     """
     scripted = True
+    custom_env = env_factory
+    built_here = policy is None
     if env_factory is None:
         from hanoiworld_jax.envs import make_task_env as env_factory
         from hanoiworld_jax.envs import resolve_task
@@ -315,32 +335,55 @@ def run_evaluation(
         from hanoiworld_jax.envs.scripted import make_scripted_policy
 
         policy = make_scripted_policy(cfg.policy, action=cfg.action, seed=cfg.seed)
+    if episode_runner is None and cfg.backend == "ray":
+        if not built_here:
+            raise ValueError(
+                "backend 'ray' builds its policy in each actor: give a scripted policy by name "
+                "(or --run-dir for a trained agent), not a policy object"
+            )
+        from hanoiworld_jax.distributed.evaluation import (
+            ray_episode_runner,
+            scripted_policy_factory,
+        )
+
+        factory = scripted_policy_factory(
+            cfg.policy, action=cfg.action, seed=cfg.seed, scripted=scripted
+        )
+        episode_runner = ray_episode_runner(
+            cfg,
+            factory,
+            env_factory=custom_env,
+            workers=cfg.ray_workers,
+            address=cfg.ray_address,
+        )
     name = policy_name or cfg.policy
     render = cfg.render if cfg.render is not None else (needs_frames or cfg.video_episodes > 0)
     if needs_frames and not render:
         raise ValueError("this policy reads frames: evaluate with render=True")
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    env = env_factory(cfg.task, reward=cfg.reward, action=cfg.action, render=render)
+    items = [(i, cfg.seed + i, i < cfg.video_episodes) for i in range(cfg.episodes)]
+    if episode_runner is None:
+        episodes = _local_episodes(cfg, env_factory, policy, render, items)
+    else:
+        episodes = iter(episode_runner(items, render))
     records: list[EpisodeRecord] = []
     start = time.perf_counter()
-    try:
-        with open(out / "episodes.jsonl.tmp", "w") as fh:
-            for i in range(cfg.episodes):
-                frames: list[np.ndarray] | None = [] if i < cfg.video_episodes else None
-                record = run_episode(
-                    env, policy, seed=cfg.seed + i, index=i, reward_mode=cfg.reward, frames=frames
-                )
-                records.append(record)
-                fh.write(json.dumps(dataclasses.asdict(record)) + "\n")
-                fh.flush()
-                if frames:
-                    write_video(frames, out / f"episode_{i:03d}.{cfg.video_format}")
-                if progress is not None:
-                    progress(i, record)
-        os.replace(out / "episodes.jsonl.tmp", out / "episodes.jsonl")
-    finally:
-        env.close()
+    with open(out / "episodes.jsonl.tmp", "w") as fh:
+        for record, frames in episodes:
+            records.append(record)
+            fh.write(json.dumps(dataclasses.asdict(record)) + "\n")
+            fh.flush()
+            if frames:
+                write_video(frames, out / f"episode_{record.index:03d}.{cfg.video_format}")
+            if progress is not None:
+                progress(record.index, record)
+    os.replace(out / "episodes.jsonl.tmp", out / "episodes.jsonl")
+    if [r.index for r in records] != [i for i, _, _ in items]:
+        raise RuntimeError(
+            f"evaluation returned episodes {[r.index for r in records]}, expected "
+            f"0..{cfg.episodes - 1}"
+        )
     summary = summarize(records)
     summary.update(
         task=cfg.task,
@@ -354,6 +397,30 @@ def run_evaluation(
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     _write_atomic(out / "summary.md", markdown_table([(cfg.task, name, summary)]))
     return summary
+
+
+EpisodeItem = tuple[int, int, bool]
+"""One evaluation episode to run: (index, seed, record a video)."""
+
+
+def _local_episodes(
+    cfg: EvalConfig,
+    env_factory: Callable[..., Any],
+    policy: Policy,
+    render: bool,
+    items: Sequence[EpisodeItem],
+) -> Iterator[tuple[EpisodeRecord, list[np.ndarray] | None]]:
+    """The episodes one after the other on one env in this process (the default runner)."""
+    env = env_factory(cfg.task, reward=cfg.reward, action=cfg.action, render=render)
+    try:
+        for index, seed, video in items:
+            frames: list[np.ndarray] | None = [] if video else None
+            record = run_episode(
+                env, policy, seed=seed, index=index, reward_mode=cfg.reward, frames=frames
+            )
+            yield record, frames
+    finally:
+        env.close()
 
 
 def collision_std_error(summary: dict[str, Any]) -> float:

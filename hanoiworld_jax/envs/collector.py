@@ -15,7 +15,10 @@ instead of stepped, so the next stored step of that stream is the new episode's 
 observation. Streams therefore advance in lockstep, one step per policy call.
 
 Seeds: env i resets with ``seed + i`` for its first episode and ``seed + i + N * k`` for its
-k-th later episode, so a run is reproducible and no two envs share a scenario.
+k-th later episode, so a run is reproducible and no two envs share a scenario. A collector that
+steps a share of a larger set of envs (a Ray collector actor) gives each env its index in the
+whole set (``seed_index``) and the set's size (``seed_stride``), so the envs meet the same
+scenarios as one collector stepping them all.
 
 With more than one env (or ``subprocess=True``) each env lives in a worker process started with
 the ``spawn`` method: the parent process holds JAX, whose threads make ``fork`` unsafe. Workers
@@ -260,6 +263,10 @@ class Collector:
             instead of the frames, so an agent acting on embeddings does not encode twice.
         worker_timeout_s: a subprocess worker that does not answer a step or reset in this
             time counts as dead; None waits forever.
+        seed_index: env i's index in the seed formula (default ``i``).
+        seed_stride: the seed formula's stride between an env's episodes (default N).
+        episode_index: the k of each env's first episode (default 0): a collector that takes
+            over from one that was lost continues its envs' seed sequences.
     """
 
     def __init__(
@@ -278,6 +285,9 @@ class Collector:
         worker_timeout_s: float | None = 120.0,
         clip_frames: int = 1,
         store_vector: bool | None = None,
+        seed_index: Sequence[int] | None = None,
+        seed_stride: int | None = None,
+        episode_index: Sequence[int] | None = None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
@@ -333,7 +343,18 @@ class Collector:
         self._is_first = np.zeros(n, bool)
         self._is_last = np.zeros(n, bool)
         self._is_terminal = np.zeros(n, bool)
-        self._episode_index = np.zeros(n, np.int64)  # k of the episode each env is in
+        # k of the next episode each env starts (its seed: seed + seed_index + seed_stride * k)
+        self._episode_index = np.zeros(n, np.int64)
+        self._seed_index = np.arange(n, dtype=np.int64)
+        self._seed_stride = n if seed_stride is None else int(seed_stride)
+        for name, given in (("seed_index", seed_index), ("episode_index", episode_index)):
+            if given is not None:
+                values = np.asarray(given, np.int64)
+                if values.shape != (n,) or values.min() < 0:
+                    raise ValueError(f"{name} must be {n} non-negative integers, got {given!r}")
+                getattr(self, f"_{name}")[:] = values
+        if self._seed_stride < 1:
+            raise ValueError(f"seed_stride must be >= 1, got {seed_stride}")
         self._episode_seed = np.zeros(n, np.int64)
         self._return = np.zeros(n, np.float64)
         self._length = np.zeros(n, np.int64)
@@ -369,8 +390,14 @@ class Collector:
 
     # ------------------------------------------------------------------------- env plumbing
 
+    @property
+    def episode_index(self) -> np.ndarray:
+        """[N] the k of the next episode each env will start (a copy)."""
+        return self._episode_index.copy()
+
     def _next_seed(self, i: int) -> int:
-        seed = self.seed + i + self.num_envs * int(self._episode_index[i])
+        k = int(self._episode_index[i])
+        seed = self.seed + int(self._seed_index[i]) + self._seed_stride * k
         self._episode_index[i] += 1
         return seed
 

@@ -189,6 +189,16 @@ class TrainConfig:
     """The vqvae agent's config on top of the preset's, e.g. ``--vqvae-config.policy-lr 1e-3``."""
     keep_checkpoints: int = 2
     """Checkpoints kept on disk (the newest)."""
+    collector: Literal["subprocess", "ray"] = "subprocess"
+    """Who steps the envs: subprocess (local worker processes, the default) or ray (collector
+    actors that each own --ray-envs-per-actor envs, the frozen encoder and the act function;
+    the evaluations run on them too). Needs the extra: pip install -e '.[ray]'."""
+    ray_address: str | None = None
+    """With --collector ray: the address of a running Ray cluster (`ray start --head` prints
+    it); default: start a local one on this machine's cores."""
+    ray_envs_per_actor: int = 1
+    """With --collector ray: envs each collector actor owns (--num-envs N makes ceil(N / this)
+    actors of one CPU each)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -226,6 +236,12 @@ class TrainConfig:
                 f"terminal_fraction must be in [0, 1] (a share of the batch), got "
                 f"{self.terminal_fraction}"
             )
+        if self.collector not in ("subprocess", "ray"):
+            raise ValueError(f"collector must be 'subprocess' or 'ray', got {self.collector!r}")
+        if self.collector != "ray" and self.ray_address is not None:
+            raise ValueError("--ray-address needs --collector ray")
+        if self.ray_envs_per_actor < 1:
+            raise ValueError(f"ray_envs_per_actor must be >= 1, got {self.ray_envs_per_actor}")
         if self.keep_checkpoints < 1:
             raise ValueError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if self.resume and self.run_dir is None:

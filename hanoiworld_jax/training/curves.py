@@ -115,6 +115,8 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
         seed=cfg.curve_seed,
         video_episodes=0,
         wrap=wrap,
+        collection=run.collector,
+        params_version=counters.updates,
     )
     record: dict[str, Any] = {"updates": counters.updates, "episodes": summary["episodes"]}
     for key in ("reward", "reward_paper", "reward_env", "collision_rate", "mean_speed", "length"):
@@ -141,12 +143,14 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
     return summary
 
 
-def log_collect_actions(run: Any, counter: ActionCounter, source: str) -> None:
-    """One ``actions`` record: the counts the collection policy took since the last one."""
-    if not run.agent.action_spec.discrete or counter.counts.sum() == 0:
+def log_collect_actions(run: Any, counts: np.ndarray, source: str) -> None:
+    """One ``actions`` record: the counts [A] the collection policy took in one collect phase
+    (``source``: "warmup" or "agent")."""
+    counts = np.asarray(counts)
+    if not run.agent.action_spec.discrete or counts.sum() == 0:
         return
-    names = action_names(counter.counts.size, run.cfg.task)
-    record = {f"count/{n}": float(c) for n, c in zip(names, counter.counts, strict=True)}
+    names = action_names(counts.size, run.cfg.task)
+    record = {f"count/{n}": float(c) for n, c in zip(names, counts, strict=True)}
     record["warmup"] = float(source == "warmup")
     run.logger.write(run.counters.env_steps, record, kind="actions")
 

@@ -40,6 +40,7 @@ import numpy as np
 
 from hanoiworld_jax.runlock import RunLock
 from hanoiworld_jax.training.agent import build_agent
+from hanoiworld_jax.training.collection import LocalCollection, PolicyHost, PolicySpec
 from hanoiworld_jax.training.config import (
     NonFiniteLossError,
     RunPreset,
@@ -47,13 +48,11 @@ from hanoiworld_jax.training.config import (
     TrainConfig,
 )
 from hanoiworld_jax.training.curves import (
-    ActionCounter,
     evaluate_during_training,
     log_collect_actions,
     reward_calibration,
 )
 from hanoiworld_jax.training.observation import Observation, setup_observation
-from hanoiworld_jax.training.policies import AgentPolicy, RandomPolicy
 from hanoiworld_jax.training.run_eval import evaluate_agent
 
 log = logging.getLogger(__name__)
@@ -79,6 +78,8 @@ class Counters:
     updates: int = 0
     episodes: int = 0
     collect_calls: int = 0
+    dropped_episodes: int = 0
+    """Episodes cut short because their env, worker or collector actor was lost."""
 
 
 @dataclasses.dataclass
@@ -119,7 +120,8 @@ class Run:
     last_return: float = float("nan")
     pending: tuple[int, Any] | None = None
     """The last update's metrics, fetched one update late (the host never waits on a step)."""
-    agent_policy: AgentPolicy | None = None
+    agent_policy_key: tuple[int, ...] | None = None
+    """The agent collection policy's root key, fixed when it first takes over from the warm-up."""
 
     @property
     def steps_per_update(self) -> float:
@@ -228,16 +230,18 @@ class Run:
         if update % self.sched.log_every == 0:
             self.logger.write(update, values, kind="train")
 
-    def close(self, quiet: bool = False) -> None:
+    def close(self, quiet: bool = False, collector: bool = True) -> None:
         """Closes the progress bar, collector, checkpointer and logger (timings logged).
 
         Args:
             quiet: an error is already on its way out (a failed write): failures to close are
                 logged, not raised, so they do not hide it.
+            collector: close the collection backend too (False: the final evaluation still
+                runs on it, e.g. on Ray collector actors; the caller closes it after).
         """
         steps = [
             lambda: self.bar is not None and self.bar.close(),
-            self.collector.close,
+            self.collector.close if collector else (lambda: None),
             self.checkpointer.close,
             lambda: self.logger.write(
                 self.counters.updates,
@@ -444,12 +448,17 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.config_overrides import given
     from hanoiworld_jax.envs import make_task_env
-    from hanoiworld_jax.envs.collector import Collector
     from hanoiworld_jax.logging import MetricsLogger, config_to_dict, run_meta, write_json_atomic
     from hanoiworld_jax.replay import TransitionQueue
 
     sched = cfg.schedule
     recoveries = _previous_recoveries(run_dir) if cfg.resume else []
+    owns_ray = False
+    if cfg.collector == "ray":
+        from hanoiworld_jax.distributed.runtime import init_ray
+
+        # Before JAX starts its threads: starting Ray forks its daemons from this process.
+        owns_ray = init_ray(cfg.ray_address)
     obs = setup_observation(cfg)
     agent = build_agent(cfg, obs, **losses)
     api = agent_module(agent)
@@ -514,16 +523,16 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         env_fn = functools.partial(
             make_env, cfg.task, reward=cfg.reward, action=cfg.action, obs=cfg.obs, render=False
         )
-    collector = Collector(
-        env_fn,
-        sched.num_envs,
+    collector = make_collection(
+        cfg,
+        obs,
+        agent,
+        act_fn,
         queue,
+        env_fn,
         # Distinct seeds per collect epoch so a resumed run does not replay old scenarios.
         seed=cfg.seed * 1000 + counters.collect_calls,
-        encode=obs.encode,
-        store_frames=obs.key == "frame",
-        policy_on_embed=obs.encode is not None,
-        clip_frames=obs.clip_frames,
+        owns_ray=owns_ray,
     )
     bar = None
     if cfg.progress:
@@ -557,6 +566,51 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     )
 
 
+def make_collection(
+    cfg: TrainConfig,
+    obs: Observation,
+    agent: Any,
+    act_fn: Any,
+    queue: Any,
+    env_fn: Any,
+    *,
+    seed: int,
+    owns_ray: bool = False,
+) -> Any:
+    """The run's collection backend (:mod:`hanoiworld_jax.training.collection`): local
+    workers, or Ray collector actors with ``--collector ray`` (``owns_ray``: this run started
+    the cluster and the backend shuts it down when it closes)."""
+    sched = cfg.schedule
+    if cfg.collector == "ray":
+        from hanoiworld_jax.distributed.collectors import RayCollection
+
+        return RayCollection(
+            cfg,
+            obs,
+            env_fn,
+            queue,
+            seed=seed,
+            num_envs=sched.num_envs,
+            envs_per_actor=cfg.ray_envs_per_actor,
+            address=cfg.ray_address,
+            shutdown=owns_ray,
+        )
+    from hanoiworld_jax.envs.collector import Collector
+
+    collector = Collector(
+        env_fn,
+        sched.num_envs,
+        queue,
+        seed=seed,
+        encode=obs.encode,
+        store_frames=obs.key == "frame",
+        policy_on_embed=obs.encode is not None,
+        clip_frames=obs.clip_frames,
+    )
+    policies = PolicyHost(agent, act_fn, sched.num_envs, convert=obs.policy_obs)
+    return LocalCollection(collector, policies)
+
+
 def _say(message: str) -> None:
     """A line for the person at the terminal (stderr, beside the progress bar), and the log."""
     import sys
@@ -565,46 +619,49 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def _collect_policy(run: Run) -> Any:
+def _collect_spec(run: Run) -> PolicySpec:
     """The random warm-up policy until ``warmup_steps``, then the agent's exploring policy
-    acting with the current parameters."""
+    (its root key fixed when it first takes over, so its RSSM carry follows the episodes)."""
     import jax
 
     cfg, sched, counters = run.cfg, run.sched, run.counters
     if counters.env_steps < sched.warmup_steps:
-        return RandomPolicy(
-            run.agent.action_spec, sched.num_envs, cfg.seed * 7919 + counters.collect_calls
-        )
-    if run.agent_policy is None:
-        run.agent_policy = AgentPolicy(
-            run.agent,
-            run.act_fn,
-            run.state.params,
-            sched.num_envs,
-            jax.random.fold_in(run.key_act, counters.updates),
-            explore=True,
-            convert=run.obs.policy_obs,
-        )
-    # The train step donates the state: always act with the current params.
-    run.agent_policy.params = run.state.params
-    return run.agent_policy
+        return PolicySpec("random", seed=cfg.seed * 7919 + counters.collect_calls)
+    if run.agent_policy_key is None:
+        key = jax.random.fold_in(run.key_act, counters.updates)
+        run.agent_policy_key = tuple(int(k) for k in np.asarray(key))
+    return PolicySpec("agent", key=run.agent_policy_key, explore=True)
 
 
 def collect_phase(run: Run) -> None:
     """Phases 2 and 3, collection: ``collect_chunk`` policy calls (fewer at the end of the
-    budget) into the queue; finished episodes are logged."""
+    budget) into the queue, through the run's collection backend; finished episodes are
+    logged, and so are episodes lost with an env, a worker or a collector actor."""
     sched, counters = run.sched, run.counters
     t0 = time.perf_counter()
-    policy = _collect_policy(run)
-    counter = ActionCounter(policy, run.agent.action_spec.size)
+    spec = _collect_spec(run)
     remaining = math.ceil((sched.env_steps - counters.env_steps) / sched.num_envs)
     calls = min(sched.collect_chunk, remaining)
-    episodes = run.collector.collect(counter, calls)
+    result = run.collector.collect(spec, run.state.params, calls, params_version=counters.updates)
     counters.collect_calls += 1
     counters.env_steps += calls * sched.num_envs
     run.timings["collect"] += time.perf_counter() - t0
-    log_collect_actions(run, counter, "warmup" if isinstance(policy, RandomPolicy) else "agent")
-    for ep in episodes:
+    if result.action_counts is not None:
+        source = "warmup" if spec.kind == "random" else "agent"
+        log_collect_actions(run, result.action_counts, source)
+    if result.dropped_episodes:
+        counters.dropped_episodes += result.dropped_episodes
+        log.warning(
+            "%d episode(s) in flight were lost with their env or collector (%d so far)",
+            result.dropped_episodes,
+            counters.dropped_episodes,
+        )
+        run.logger.write(
+            counters.env_steps,
+            {"dropped_episodes": float(counters.dropped_episodes)},
+            kind="collector",
+        )
+    for ep in result.episodes:
         counters.episodes += 1
         run.last_return = ep.episode_return
         run.logger.write(
@@ -740,7 +797,7 @@ def _train_opened(run: Run) -> dict[str, Any]:
         if failure is not None:
             raise failure from err
         raise
-    run.close()
+    run.close(collector=interrupted)
     if interrupted:
         raise KeyboardInterrupt
 
@@ -757,6 +814,8 @@ def _train_opened(run: Run) -> dict[str, Any]:
             run.obs,
             run.key_eval,
             out=run.run_dir / "eval",
+            collection=run.collector,
+            params_version=run.counters.updates,
         )
         write_json_atomic(
             run.run_dir / "timings.json", {**run.timings, **dataclasses.asdict(run.counters)}
@@ -767,4 +826,6 @@ def _train_opened(run: Run) -> dict[str, Any]:
         if failure is None:
             raise
         raise failure from err
+    finally:
+        run.collector.close()
     return summary

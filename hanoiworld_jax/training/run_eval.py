@@ -13,6 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hanoiworld_jax.training.agent import build_agent
 from hanoiworld_jax.training.config import TrainConfig
 from hanoiworld_jax.training.observation import Observation, setup_observation
@@ -21,7 +23,7 @@ from hanoiworld_jax.training.policies import EvalAgentPolicy
 log = logging.getLogger(__name__)
 
 
-def _eval_env(obs: Observation) -> tuple[Callable[..., Any] | None, bool]:
+def eval_env_factory(obs: Observation) -> tuple[Callable[..., Any] | None, bool]:
     """``(env_factory, needs_frames)`` of the harness for a run's observation.
 
     The frame agents read the rendered frames (the harness's default env). The kinematics
@@ -49,18 +51,24 @@ def evaluate_agent(
     seed: int | None = None,
     video_episodes: int | None = None,
     wrap: Callable[[Any], Any] | None = None,
+    collection: Any = None,
+    params_version: int = 0,
 ) -> dict[str, Any]:
     """Greedy-policy evaluation on held-out seeds through the common harness.
 
     Args:
         episodes, seed, video_episodes: default the final evaluation's (the preset's episodes
             and video, ``cfg.eval_seed``); the evaluations during training pass their own.
-        wrap: wraps the evaluation policy (e.g. to count its actions).
+        wrap: wraps the evaluation policy (e.g. to count its actions: a wrapper with a
+            ``counts`` array gets the remote episodes' action counts added).
+        collection: the run's collection backend; one with an ``evaluate`` method (Ray
+            collector actors) runs the episodes, the records the same as here.
+        params_version: the parameters' version (update count) for such a backend.
     """
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
     sched = cfg.schedule
-    env_factory, needs_frames = _eval_env(obs)
+    env_factory, needs_frames = eval_env_factory(obs)
     eval_cfg = EvalConfig(
         task=cfg.task,
         policy=cfg.agent_name,
@@ -76,12 +84,22 @@ def evaluate_agent(
     policy = EvalAgentPolicy(agent, act_fn, params, obs, key)
     if wrap is not None:
         policy = wrap(policy)
+    runner = None
+    if hasattr(collection, "evaluate"):
+
+        def runner(items: list[tuple[int, int, bool]], render: bool) -> list[Any]:
+            results = collection.evaluate(eval_cfg, params, params_version, key, items, render)
+            if hasattr(policy, "counts") and collection.last_eval_counts is not None:
+                policy.counts += collection.last_eval_counts
+            return results
+
     return run_evaluation(
         eval_cfg,
         policy=policy,
         policy_name=cfg.agent_name,
         needs_frames=needs_frames,
         env_factory=env_factory,
+        episode_runner=runner,
     )
 
 
@@ -148,11 +166,35 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out or run_dir / f"eval_seed{eval_cfg.seed}")
-    env_factory, needs_frames = _eval_env(obs)
+    env_factory, needs_frames = eval_env_factory(obs)
+    runner = None
+    if cfg.backend == "ray":
+        from hanoiworld_jax.distributed.collectors import bundle_files
+        from hanoiworld_jax.distributed.evaluation import (
+            AgentPolicyFactory,
+            params_to_numpy,
+            ray_episode_runner,
+        )
+
+        # The agent travels whole (config, encoder files, parameters): no shared filesystem.
+        factory = AgentPolicyFactory(
+            train_cfg,
+            bundle_files(saved["encoder_bundle"]),
+            params_to_numpy(state.params),
+            tuple(int(k) for k in np.asarray(jax.random.PRNGKey(eval_cfg.seed))),
+        )
+        runner = ray_episode_runner(
+            cfg,
+            factory,
+            env_factory=env_factory,
+            workers=cfg.ray_workers,
+            address=cfg.ray_address,
+        )
     return run_evaluation(
         cfg,
         policy=policy,
         policy_name=train_cfg.agent_name,
         needs_frames=needs_frames,
         env_factory=env_factory,
+        episode_runner=runner,
     )
