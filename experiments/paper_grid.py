@@ -2,6 +2,9 @@
 
     python experiments/paper_grid.py --budget cpu --out runs/grid_cpu --jobs 2
     python experiments/paper_grid.py --budget cpu --out runs/grid_cpu --report-only
+    python experiments/paper_grid.py --budget paper --out /shared/grid --backend ray \
+        --ray-address auto
+
 
 Budgets (hanoiworld_jax.grid.BUDGETS): ``cpu`` (highway-fast, merge-fast, roundabout-fast;
 quick sizes; 1500 env steps (300 random) and train ratio 32 for every agent; 3 seeds; 34 evaluation
@@ -12,6 +15,9 @@ episodes per seed),
 for a GPU), ``smoke`` (a minute).
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
 kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
+``--backend ray`` runs each (agent, task, seed) as a Ray task (the optional extra ``.[ray]``) on a
+local cluster or the one at ``--ray-address``; on several nodes, --out must be on a file system
+that every node mounts at the same path (hanoiworld_jax.distributed.grid).
 """
 
 from __future__ import annotations
@@ -30,7 +36,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", choices=sorted(grid.BUDGETS), default="cpu")
     parser.add_argument("--out", type=Path, default=None, help="default runs/grid_<budget>")
     parser.add_argument("--agents", default=",".join(grid.AGENTS), help="comma-separated")
-    parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        help="runs at a time (process backend; Ray runs as many as the cluster's resources allow)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=grid.BACKENDS,
+        default="process",
+        help="process: a process pool on this machine; ray: one Ray task per run",
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="join the Ray cluster at ADDR (what `ray start --head` prints, or auto); default: "
+        "start a local one (--backend ray)",
+    )
+    parser.add_argument(
+        "--cpus-per-run",
+        type=int,
+        default=1,
+        metavar="N",
+        help="CPUs each Ray task declares (--backend ray; 1, the default, also makes its XLA "
+        "single-threaded)",
+    )
     parser.add_argument("--report-only", action="store_true", help="tables from finished runs")
     parser.add_argument("--floors", type=Path, default=Path("docs/floors/floors.json"))
     args = parser.parse_args(argv)
@@ -40,11 +72,23 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown agents {unknown}; choose from {list(grid.AGENTS)}")
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
+    if args.cpus_per_run < 1:
+        parser.error("--cpus-per-run must be >= 1")
+    if args.backend != "ray" and (args.ray_address is not None or args.cpus_per_run != 1):
+        parser.error("--ray-address and --cpus-per-run need --backend ray")
     out = args.out or Path("runs") / f"grid_{args.budget}"
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     failed = 0
     if not args.report_only:
-        records = grid.run_grid(grid.BUDGETS[args.budget], out, agents=agents, jobs=args.jobs)
+        records = grid.run_grid(
+            grid.BUDGETS[args.budget],
+            out,
+            agents=agents,
+            jobs=args.jobs,
+            backend=args.backend,
+            ray_address=args.ray_address,
+            cpus_per_run=args.cpus_per_run,
+        )
         failed = sum(not r["ok"] for r in records)
     command = "python experiments/paper_grid.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
     path = grid.write_report(

@@ -15,6 +15,11 @@ budget, evaluation seeds and protocol for every agent. Then :func:`write_report`
 Runs are resumable: a finished run (``eval/summary.json``) is skipped, an interrupted one
 continues from its checkpoint. A failing run is reported and the others go on.
 
+Two backends run the same cells with the same records: ``process`` (default) is a spawn process
+pool on this machine, ``jobs`` at a time; ``ray`` makes each run a Ray task on a local or joined
+cluster (:mod:`hanoiworld_jax.distributed.grid`, the optional extra; this module never imports
+Ray itself, so the single-machine path works without it).
+
 Budgets (:data:`BUDGETS`): ``cpu`` (fast tasks, quick sizes, a reduced budget equal for all
 agents) finishes in a few hours on 2 cores; ``quick`` is the quick preset's whole schedule on
 the fast tasks (the learning issue's table: 3 seeds, 50 held-out episodes each); ``paper`` is
@@ -203,7 +208,53 @@ def _encoder_for(task: str, budget: Budget) -> str:
     from hanoiworld_jax.training import TrainConfig, resolve_encoder
 
     cfg = TrainConfig(agent="hanoiworld", task=task, preset=budget.preset, seed=0, progress=False)  # type: ignore[arg-type]
-    return str(resolve_encoder(cfg))
+    # Absolute: the bundle is cached under this worker's working directory, which need not be
+    # the one of the worker that trains the runs (another node of a Ray cluster).
+    return str(resolve_encoder(cfg).resolve())
+
+
+BACKENDS = ("process", "ray")
+"""Where :func:`run_grid` runs the cells: a local process pool, or tasks on a Ray cluster."""
+
+_AGENT_ORDER = {"dreamerv3": 0, "vqvae": 1, "hanoiworld": 2}
+"""Submission order: longest runs (DreamerV3) first, HanoiWorld (waits for its encoder) last."""
+
+
+def plan_grid(
+    budget: Budget, out: Path, agents: Sequence[str] = AGENTS
+) -> tuple[list[RunSpec], list[RunSpec]]:
+    """Every cell of the grid, and the unfinished ones in submission order (both backends).
+
+    Raises:
+        ValueError: an agent not in :data:`AGENTS`.
+    """
+    for agent in agents:
+        if agent not in AGENTS:
+            raise ValueError(f"unknown agent {agent!r}; choose from {AGENTS}")
+    specs = [
+        RunSpec(agent, task, seed)
+        for agent in sorted(agents, key=lambda a: _AGENT_ORDER[a])
+        for task in budget.tasks
+        for seed in budget.seeds
+    ]
+    todo = [s for s in specs if not is_done(s, out)]
+    log.info("%d of %d runs to do", len(todo), len(specs))
+    return specs, todo
+
+
+def print_record(record: dict[str, Any]) -> None:
+    """The one status line of a finished (or failed) run."""
+    state = "done" if record["ok"] else f"FAILED ({record['error']})"
+    print(
+        f"{record['agent']:10s} {record['task']:16s} seed {record['seed']}: {state} "
+        f"in {record['wall_s']:.0f} s",
+        flush=True,
+    )
+
+
+def write_status(out: Path, records: list[dict[str, Any]]) -> None:
+    """``<out>/grid_status.json``: this invocation's records, in submission order."""
+    (Path(out) / "grid_status.json").write_text(json.dumps(records, indent=1))
 
 
 def run_grid(
@@ -214,6 +265,9 @@ def run_grid(
     jobs: int = 2,
     run_fn: Callable[..., dict[str, Any]] = _run_one,
     encoder_fn: Callable[[str, Budget], str] = _encoder_for,
+    backend: str = "process",
+    ray_address: str | None = None,
+    cpus_per_run: int = 1,
 ) -> list[dict[str, Any]]:
     """Runs every unfinished (agent, task, seed) of the grid, ``jobs`` at a time.
 
@@ -221,21 +275,45 @@ def run_grid(
     ``runs/encoders/``) and shared by its seeds: the seeds vary the agent, not the encoder.
     Longest runs (DreamerV3) are started first. Returns the status records (also written to
     ``<out>/grid_status.json``).
+
+    Args:
+        budget: the grid's tasks, seeds and schedule.
+        out: the grid directory (``runs/<agent>_<task>_seed<s>/``, ``grid_status.json``).
+        agents: which of :data:`AGENTS` to run.
+        jobs: runs at a time (process backend; Ray runs as many as the cluster's resources
+            allow).
+        run_fn, encoder_fn: the workers (stand-ins in tests); module-level, so that a spawned
+            process or a Ray worker can unpickle them.
+        backend: ``"process"`` (a spawn process pool here) or ``"ray"``
+            (:func:`hanoiworld_jax.distributed.grid.run_grid_ray`).
+        ray_address: the cluster to join (backend ``"ray"``; None starts a local one).
+        cpus_per_run: CPUs each Ray task declares (backend ``"ray"``).
+
+    Raises:
+        ValueError: an unknown agent or backend, or a Ray option with the process backend.
     """
-    for agent in agents:
-        if agent not in AGENTS:
-            raise ValueError(f"unknown agent {agent!r}; choose from {AGENTS}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
+    if backend == "ray":
+        # Imported here: only the Ray backend may load Ray (the optional extra).
+        from hanoiworld_jax.distributed.grid import run_grid_ray
+
+        return run_grid_ray(
+            budget,
+            out,
+            agents=agents,
+            address=ray_address,
+            cpus_per_run=cpus_per_run,
+            run_fn=run_fn,
+            encoder_fn=encoder_fn,
+        )
+    if ray_address is not None:
+        raise ValueError("ray_address joins a Ray cluster: it needs backend='ray'")
+    if cpus_per_run != 1:
+        raise ValueError("cpus_per_run is a Ray task's CPUs: it needs backend='ray' (use jobs)")
     out = Path(out)
+    specs, todo = plan_grid(budget, out, agents)
     out.mkdir(parents=True, exist_ok=True)
-    order = {"dreamerv3": 0, "vqvae": 1, "hanoiworld": 2}
-    specs = [
-        RunSpec(agent, task, seed)
-        for agent in sorted(agents, key=lambda a: order[a])
-        for task in budget.tasks
-        for seed in budget.seeds
-    ]
-    todo = [s for s in specs if not is_done(s, out)]
-    log.info("%d of %d runs to do", len(todo), len(specs))
     records: list[dict[str, Any]] = []
     context = get_context("spawn")  # fresh interpreters: JAX state is not fork-safe
     with ProcessPoolExecutor(jobs, mp_context=context) as pool:
@@ -255,13 +333,8 @@ def run_grid(
         for future in futures:
             record = future.result()
             records.append(record)
-            state = "done" if record["ok"] else f"FAILED ({record['error']})"
-            print(
-                f"{record['agent']:10s} {record['task']:16s} seed {record['seed']}: {state} "
-                f"in {record['wall_s']:.0f} s",
-                flush=True,
-            )
-    (out / "grid_status.json").write_text(json.dumps(records, indent=1))
+            print_record(record)
+    write_status(out, records)
     return records
 
 
