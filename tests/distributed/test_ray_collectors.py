@@ -57,14 +57,19 @@ def _env_fn(cfg):
 
 def _collect_twice(collection, params):
     """A warm-up phase then an agent phase, as `train` does them."""
-    first = collection.collect(PolicySpec("random", seed=11), None, 12)
+    first = collection.collect(PolicySpec("random", seed=11), None, WARMUP)
     key = tuple(int(k) for k in np.asarray(jax.random.PRNGKey(5)))
     second = collection.collect(PolicySpec("agent", key=key), params, 10, params_version=1)
     return first, second
 
 
+WARMUP = 48
+"""Warm-up steps of the identity test: long enough for random driving to end episodes (so the
+seeds of later episodes are compared too)."""
+
+
 def _queue_arrays(queue):
-    return {k: v[:, :22].copy() for k, v in queue._data.items()}
+    return {k: v[:, : WARMUP + 10].copy() for k, v in queue._data.items()}
 
 
 def test_split_rows__consecutive_groups():
@@ -88,13 +93,13 @@ def test_ray_collectors__same_steps_and_evaluation_as_the_local_collector(ray_lo
     local.close()
     want = _queue_arrays(local_queue)
 
-    warm = slice(0, 12)  # the warm-up phase's steps
+    warm = slice(0, WARMUP)  # the warm-up phase's steps
     # Two actors, one env each (two processes): the warm-up's steps are the local ones, and the
     # frames drawn inside the actors are real.
     queue = TransitionQueue(200, 2, spec, seed=0)
     two = RayCollection(cfg, obs, env_fn, queue, seed=7, num_envs=2, envs_per_actor=1)
     try:
-        first = two.collect(PolicySpec("random", seed=11), None, 12)
+        first = two.collect(PolicySpec("random", seed=11), None, WARMUP)
         assert len({w["pid"] for w in two.where()}) == 2
     finally:
         two.close()
@@ -102,6 +107,11 @@ def test_ray_collectors__same_steps_and_evaluation_as_the_local_collector(ray_lo
     for key in want:
         np.testing.assert_array_equal(got[key][:, warm], want[key][:, warm], err_msg=key)
     np.testing.assert_array_equal(first.action_counts, local_results[0].action_counts)
+    # Episodes ended and new ones began: their seeds (seed + env + N * k) were compared too.
+    assert local_results[0].episodes and got["is_first"][:, 1:WARMUP].any()
+    assert [(e.seed, e.episode_return) for e in first.episodes] == [
+        (e.seed, e.episode_return) for e in local_results[0].episodes
+    ]
     frames = got["frame"][:, warm]
     assert frames.std() > 10 and (frames.reshape(-1, 3).max(0) > 100).all()
 
