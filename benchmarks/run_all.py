@@ -32,7 +32,7 @@ import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
-BENCHMARKS = ("train_step", "encoder", "collect", "replay", "train_loop")
+BENCHMARKS = ("train_step", "encoder", "collect", "replay", "train_loop", "ray_collect")
 """In run order (train_step before train_loop: with a compilation cache they share the step)."""
 
 DEFAULT_OUT = Path("benchmarks/results.jsonl")
