@@ -459,6 +459,7 @@ class RayCollection:
         # constructor's own arguments stay small and inline.)
         self._bundle_ref = None if bundle is None else self.ray.put(bundle)
         bundle_box = None if bundle is None else [self._bundle_ref]
+        self._setups: list[Any] = []
         try:
             for slot, rows in enumerate(self.rows):
                 options = collector_actor_options(num_cpus)
@@ -475,7 +476,10 @@ class RayCollection:
                     num_actors=len(self.rows),
                     num_cpus=num_cpus,
                 )
-                self.actors.append(cls.options(**options).remote(setup))
+                # The constructor's argument, held here for the actor's life: a restart
+                # reruns the constructor on it (Ray frees unreferenced arguments).
+                self._setups.append(self.ray.put(setup))
+                self.actors.append(cls.options(**options).remote(self._setups[-1]))
             self.ray.get([self._start(j) for j in range(len(self.actors))])
         except BaseException:
             self.close()
