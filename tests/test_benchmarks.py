@@ -35,6 +35,7 @@ EXPECTED_NAMES = {
     "collect": {"collect/collector"},
     "replay": {"replay/insert", "replay/sample", "replay/sample_to_device"},
     "train_loop": {"train_loop/debug"},
+    "ray_collect": {"ray_collect/collector", "ray_collect/rollout_overhead"},
 }
 
 
