@@ -49,3 +49,25 @@ def test_device_modules__import_no_host_libraries():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "", f"device code imported: {result.stdout.strip()}"
+
+
+def test_core_package__never_imports_ray():
+    """Ray is the optional extra: only hanoiworld_jax.distributed may import it, so every other
+    module (the CLI, the train loop, evaluation, the grid) imports without it."""
+    root = Path(hanoiworld_jax.__file__).parent
+    modules = [
+        info.name
+        for info in pkgutil.walk_packages([str(root)], prefix="hanoiworld_jax.")
+        if not info.name.startswith("hanoiworld_jax.distributed")
+    ]
+    assert "hanoiworld_jax.training.loop" in modules and "hanoiworld_jax.grid" in modules
+    code = (
+        "import importlib, sys\n"
+        f"for name in {modules!r}: importlib.import_module(name)\n"
+        "print('ray' in sys.modules)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "False", "a core module imported ray"

@@ -305,11 +305,12 @@ class CollectorActor:
         """
         import jax
 
+        from hanoiworld_jax.training.curves import CountingEvalPolicy
         from hanoiworld_jax.training.policies import EvalAgentPolicy
         from hanoiworld_jax.training.run_eval import eval_env_factory
 
         params = self._fetch_params(params_box, version)
-        policy = _CountingActs(
+        policy = CountingEvalPolicy(
             EvalAgentPolicy(
                 self.agent,
                 self.act_fn,
@@ -332,23 +333,6 @@ class CollectorActor:
         for env in self._eval_envs.values():
             env.close()
         self._eval_envs = {}
-
-
-class _CountingActs:
-    """An evaluation policy (``reset``, ``act``) that counts its discrete actions."""
-
-    def __init__(self, policy: Any, num_actions: int) -> None:
-        self.policy = policy
-        self.counts = np.zeros(num_actions, np.int64)
-
-    def reset(self, seed: int) -> None:
-        self.policy.reset(seed)
-
-    def act(self, obs: Any, env: Any) -> Any:
-        action = self.policy.act(obs, env)
-        if isinstance(action, int | np.integer):
-            self.counts[int(action)] += 1
-        return action
 
 
 def make_eval_env(eval_cfg: Any, factory: Callable[..., Any] | None, render: bool) -> Any:

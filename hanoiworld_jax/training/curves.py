@@ -59,7 +59,7 @@ class ActionCounter:
         return actions
 
 
-class _CountingEvalPolicy:
+class CountingEvalPolicy:
     """The evaluation protocol's policy (``reset``, ``act``), counting its discrete actions."""
 
     def __init__(self, policy: Any, num_actions: int) -> None:
@@ -97,10 +97,10 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
     cfg, sched, counters = run.cfg, run.sched, run.counters
     t0 = time.perf_counter()
     num_actions = run.agent.action_spec.size
-    counting: dict[str, _CountingEvalPolicy] = {}
+    counting: dict[str, CountingEvalPolicy] = {}
 
     def wrap(policy: Any) -> Any:
-        counting["policy"] = _CountingEvalPolicy(policy, num_actions)
+        counting["policy"] = CountingEvalPolicy(policy, num_actions)
         return counting["policy"]
 
     summary = evaluate_agent(
@@ -380,6 +380,7 @@ def plot_reward_calibration(data: dict[str, np.ndarray], path: str | Path, *, ta
 
 __all__ = [
     "ActionCounter",
+    "CountingEvalPolicy",
     "calibration_summary",
     "evaluate_during_training",
     "log_collect_actions",

@@ -142,13 +142,11 @@ def test_ray_collectors__same_steps_and_evaluation_as_the_local_collector(ray_lo
     assert len(local_records.splitlines()) == 3 and here["reward"] == there["reward"]
 
 
-def test_train__collector_ray_debug_run_reaches_its_evaluation(ray_local, tmp_path, bundle):
-    """The whole run (warm-up, agent collection, the evaluation) on collector actors; the toy
-    bandit keeps env time out of it (highway-fast frames are the test above's)."""
-    run_dir = tmp_path / "run"
-    cfg = TrainConfig(
+def _ray_debug_config(run_dir, bundle, task, **kwargs):
+    """A debug HanoiWorld run on Ray collectors: 60 env steps, 20 of warm-up, 2 eval episodes."""
+    defaults = dict(
         preset="debug",
-        task="hanoiworld/bandit",
+        task=task,
         encoder=bundle,
         run_dir=run_dir,
         env_steps=60,
@@ -157,7 +155,14 @@ def test_train__collector_ray_debug_run_reaches_its_evaluation(ray_local, tmp_pa
         collector="ray",
         progress=False,
     )
-    summary = train(cfg)
+    return TrainConfig(**{**defaults, **kwargs})
+
+
+def test_train__collector_ray_debug_run_reaches_its_evaluation(ray_local, tmp_path, bundle):
+    """The whole run (warm-up, agent collection, the evaluation) on collector actors; the toy
+    bandit keeps env time out of it (highway-fast frames are the test above's)."""
+    run_dir = tmp_path / "run"
+    summary = train(_ray_debug_config(run_dir, bundle, "hanoiworld/bandit"))
     assert summary["episodes"] == 2 and summary["first_seed"] == 100_000
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["env_steps"] == 60 and timings["dropped_episodes"] == 0
@@ -193,19 +198,8 @@ def test_train__a_collector_actor_that_dies_is_restarted_counted_and_the_run_fin
     crashing_env.PLAN.write_text(json.dumps({"marker": str(marker), "at_step": 9}))
     try:
         run_dir = tmp_path / "run"
-        cfg = TrainConfig(
-            preset="debug",
-            task="tests.distributed.crashing_env:make",
-            encoder=bundle,
-            run_dir=run_dir,
-            env_steps=60,
-            warmup_steps=20,
-            num_envs=2,
-            eval_episodes=2,
-            collector="ray",
-            progress=False,
-        )
-        summary = train(cfg)
+        task = "tests.distributed.crashing_env:make"
+        summary = train(_ray_debug_config(run_dir, bundle, task, num_envs=2))
     finally:
         crashing_env.PLAN.unlink(missing_ok=True)
     assert marker.exists(), "no env process died: the test did not test anything"
