@@ -158,14 +158,29 @@ def _ray_debug_config(run_dir, bundle, task, **kwargs):
     return TrainConfig(**{**defaults, **kwargs})
 
 
-def test_train__collector_ray_debug_run_reaches_its_evaluation(ray_local, tmp_path, bundle):
-    """The whole run (warm-up, agent collection, the evaluation) on collector actors; the toy
-    bandit keeps env time out of it (highway-fast frames are the test above's)."""
+def test_train__collector_ray_run_survives_a_dead_actor_and_reaches_its_evaluation(
+    ray_local, tmp_path, bundle
+):
+    """A debug run on two collector actors (warm-up, agent collection, the evaluation on the
+    actors) in which an env's process dies once mid-collection (``os._exit``): the actor is
+    restarted, its episode in flight dropped and counted, all env steps delivered, the run
+    reaches its evaluation; then ``evaluate --run-dir --backend ray`` gives the local records.
+    (One run for both: each costs a minute of CI on 2 cores.)"""
+    marker = tmp_path / "crashed"
+    crashing_env.PLAN.write_text(json.dumps({"marker": str(marker), "at_step": 9}))
     run_dir = tmp_path / "run"
-    summary = train(_ray_debug_config(run_dir, bundle, "hanoiworld/bandit"))
+    try:
+        task = "tests.distributed.crashing_env:make"
+        summary = train(_ray_debug_config(run_dir, bundle, task, num_envs=2))
+    finally:
+        crashing_env.PLAN.unlink(missing_ok=True)
+    assert marker.exists(), "no env process died: the test did not test anything"
     assert summary["episodes"] == 2 and summary["first_seed"] == 100_000
     timings = json.loads((run_dir / "timings.json").read_text())
-    assert timings["env_steps"] == 60 and timings["dropped_episodes"] == 0
+    # All env steps were delivered; the dead actor's one env lost its episode in flight.
+    assert timings["env_steps"] == 60 and timings["dropped_episodes"] == 1
+    records = read_metrics(run_dir / "metrics.jsonl", kind="collector")
+    assert records and records[-1]["dropped_episodes"] == 1
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["train"]["collector"] == "ray"
     assert ray_local.is_initialized()  # the test's cluster: not the run's to shut down
@@ -189,26 +204,6 @@ def test_evaluate__scripted_floor_on_ray_gives_the_local_records(ray_local, tmp_
     assert len(local.splitlines()) == 3
     with pytest.raises(ValueError, match="--backend ray"):
         EvalConfig(ray_address="127.0.0.1:6379")
-
-
-def test_train__a_collector_actor_that_dies_is_restarted_counted_and_the_run_finishes(
-    ray_local, tmp_path, bundle
-):
-    marker = tmp_path / "crashed"
-    crashing_env.PLAN.write_text(json.dumps({"marker": str(marker), "at_step": 9}))
-    try:
-        run_dir = tmp_path / "run"
-        task = "tests.distributed.crashing_env:make"
-        summary = train(_ray_debug_config(run_dir, bundle, task, num_envs=2))
-    finally:
-        crashing_env.PLAN.unlink(missing_ok=True)
-    assert marker.exists(), "no env process died: the test did not test anything"
-    assert summary["episodes"] == 2
-    timings = json.loads((run_dir / "timings.json").read_text())
-    # All env steps were delivered; the dead actor's one env lost its episode in flight.
-    assert timings["env_steps"] == 60 and timings["dropped_episodes"] == 1
-    records = read_metrics(run_dir / "metrics.jsonl", kind="collector")
-    assert records and records[-1]["dropped_episodes"] == 1
 
 
 def test_ray_collection__survives_losing_the_node_its_collector_lives_on(tmp_path, bundle):
