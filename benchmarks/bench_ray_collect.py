@@ -90,9 +90,8 @@ def _setup(policy: str, task: str, args: argparse.Namespace, root: Path) -> dict
 
 def _collection(backend: str, envs: int, s: dict[str, Any], capacity: int) -> Any:
     from hanoiworld_jax.envs import make_task_env
-    from hanoiworld_jax.envs.collector import Collector
     from hanoiworld_jax.replay import TransitionQueue
-    from hanoiworld_jax.training.collection import LocalCollection, PolicyHost
+    from hanoiworld_jax.training.collection import LocalCollection, PolicyHost, make_collector
 
     cfg, obs = s["cfg"], s["obs"]
     env_fn = functools.partial(make_task_env, cfg.task, reward=cfg.reward, action=cfg.action)
@@ -101,16 +100,7 @@ def _collection(backend: str, envs: int, s: dict[str, Any], capacity: int) -> An
         from hanoiworld_jax.distributed.collectors import RayCollection
 
         return RayCollection(cfg, obs, env_fn, queue, seed=0, num_envs=envs, envs_per_actor=1)
-    collector = Collector(
-        env_fn,
-        envs,
-        queue,
-        seed=0,
-        encode=obs.encode,
-        store_frames=obs.key == "frame",
-        policy_on_embed=obs.encode is not None,
-        clip_frames=obs.clip_frames,
-    )
+    collector = make_collector(obs, env_fn, envs, queue, seed=0)
     return LocalCollection(collector, PolicyHost(s["agent"], s["act_fn"], envs))
 
 

@@ -49,7 +49,12 @@ from hanoiworld_jax.distributed.runtime import (
     require_ray,
     worker_env,
 )
-from hanoiworld_jax.training.collection import CollectResult, PolicyHost, PolicySpec
+from hanoiworld_jax.training.collection import (
+    CollectResult,
+    PolicyHost,
+    PolicySpec,
+    make_collector,
+)
 
 log = logging.getLogger(__name__)
 
@@ -213,20 +218,15 @@ class CollectorActor:
 
     def start(self, seed: int, episode_index: Sequence[int]) -> dict[str, Any]:
         """(Re)makes the envs; env ``g`` of the run starts episode ``k = episode_index[i]``."""
-        from hanoiworld_jax.envs.collector import Collector
-
         if self.collector is not None:
             self.collector.close()
         self.recorder = StepRecorder(self.setup.spec, len(self.rows))
-        self.collector = Collector(
+        self.collector = make_collector(
+            self.obs,
             self.setup.env_fn,
             len(self.rows),
             self.recorder,
             seed=seed,
-            encode=self.obs.encode,
-            store_frames=self.obs.key == "frame",
-            policy_on_embed=self.obs.encode is not None,
-            clip_frames=self.obs.clip_frames,
             # The actor is the parallel unit: its envs step in its own process.
             subprocess=False,
             seed_index=self.rows,

@@ -140,6 +140,27 @@ class PolicyHost:
         return self._agent_policy
 
 
+def make_collector(
+    obs: Any, env_fn: Any, num_envs: int, queue: Any, *, seed: int, **kwargs: Any
+) -> Any:
+    """The :class:`~hanoiworld_jax.envs.collector.Collector` of a run's observation: the frozen
+    encoder once per step (HanoiWorld, the policy acting on its output), frames stored for the
+    pixel agents; ``kwargs`` pass through (an actor's ``seed_index``, ``subprocess=False``...)."""
+    from hanoiworld_jax.envs.collector import Collector
+
+    return Collector(
+        env_fn,
+        num_envs,
+        queue,
+        seed=seed,
+        encode=obs.encode,
+        store_frames=obs.key == "frame",
+        policy_on_embed=obs.encode is not None,
+        clip_frames=obs.clip_frames,
+        **kwargs,
+    )
+
+
 def counting(policy: Any, agent: Any) -> ActionCounter:
     """``policy`` wrapped to count its discrete actions."""
     return ActionCounter(policy, agent.action_spec.size)

@@ -40,7 +40,12 @@ import numpy as np
 
 from hanoiworld_jax.runlock import RunLock
 from hanoiworld_jax.training.agent import build_agent
-from hanoiworld_jax.training.collection import LocalCollection, PolicyHost, PolicySpec
+from hanoiworld_jax.training.collection import (
+    LocalCollection,
+    PolicyHost,
+    PolicySpec,
+    make_collector,
+)
 from hanoiworld_jax.training.config import (
     NonFiniteLossError,
     RunPreset,
@@ -595,18 +600,7 @@ def make_collection(
             address=cfg.ray_address,
             shutdown=owns_ray,
         )
-    from hanoiworld_jax.envs.collector import Collector
-
-    collector = Collector(
-        env_fn,
-        sched.num_envs,
-        queue,
-        seed=seed,
-        encode=obs.encode,
-        store_frames=obs.key == "frame",
-        policy_on_embed=obs.encode is not None,
-        clip_frames=obs.clip_frames,
-    )
+    collector = make_collector(obs, env_fn, sched.num_envs, queue, seed=seed)
     policies = PolicyHost(agent, act_fn, sched.num_envs, convert=obs.policy_obs)
     return LocalCollection(collector, policies)
 
