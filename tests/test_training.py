@@ -114,7 +114,10 @@ def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     report = (run_dir / "report.md").read_text()
     assert "## Learning curve" in report and "Learning bar on highway-fast" in report
     assert "## Reward head calibration" in report
+    assert "One-step prediction of the next observation by the prior" in report
     calibration = np.load(run_dir / "reward_calibration.npz")
+    valid = calibration["pred_valid"]
+    assert valid.any() and np.all(calibration["pred_other"][valid] >= 0.0)
     queue = TransitionQueue.load(run_dir / "replay.npz")
     np.testing.assert_array_equal(calibration["observed"], queue.read_stream(0)["reward"])
 

@@ -57,6 +57,11 @@ class WorldModelConfig:
     """Uniform mix of the latent categoricals (1%)."""
     initial: str = "learned"
     """Initial RSSM state: "learned" (tanh of a trained vector, DreamerV3) or "zero"."""
+    action_input: str = "separate"
+    """How a_{t-1} enters the GRU: "separate" (its own normed layer of ``hidden`` units beside
+    z_{t-1}'s, as in DreamerV3's 2024 RSSM) or "concat" (one layer on [z_{t-1}, a_{t-1}], the
+    2023 code). With "concat" the one-hot action is 1 of S + 1 active inputs and the prior
+    barely used it (README, "Deviations from the paper")."""
     free_bits: float = 1.0
     """KL floor in nats of eq:L_dyn and eq:L_rep."""
     reward_bins: int = 255
@@ -85,6 +90,11 @@ class WorldModelConfig:
             self.initial in ("learned", "zero"),
             "WorldModelConfig.initial",
             f'must be "learned" or "zero", got {self.initial!r}',
+        )
+        _require(
+            self.action_input in ("separate", "concat"),
+            "WorldModelConfig.action_input",
+            f'must be "separate" or "concat", got {self.action_input!r}',
         )
         _require(self.free_bits >= 0.0, "WorldModelConfig.free_bits", "must be >= 0")
         _require(

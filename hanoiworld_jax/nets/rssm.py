@@ -47,6 +47,8 @@ class RSSMNet(nn.Module):
     def setup(self) -> None:
         cfg = self.cfg
         self.img_in = NormedDense(cfg.hidden)
+        if cfg.action_input == "separate":
+            self.action_in = NormedDense(cfg.hidden)
         self.gru = nn.Dense(3 * cfg.deter, use_bias=False)
         self.gru_norm = nn.LayerNorm(epsilon=LAYER_NORM_EPS)
         self.prior_hidden = NormedDense(cfg.hidden)
@@ -66,7 +68,12 @@ class RSSMNet(nn.Module):
 
     def gru_step(self, deter: Array, stoch: Array, action: Array) -> Array:
         """Layer-normed GRU: ([..., D], [..., S*K], [..., A]) -> h_t [..., D]."""
-        x = self.img_in(jnp.concatenate([stoch, action], axis=-1))
+        if self.cfg.action_input == "separate":
+            # The action's own layer: concatenated with z's one-hot (S active inputs of S*K),
+            # a one-hot action is too small a part of one layer's input for the prior to use.
+            x = jnp.concatenate([self.img_in(stoch), self.action_in(action)], axis=-1)
+        else:
+            x = self.img_in(jnp.concatenate([stoch, action], axis=-1))
         # One fused matmul for all three gates (big matmuls are what XLA:CPU runs fast).
         gates = self.gru_norm(self.gru(jnp.concatenate([x, deter], axis=-1)))
         reset, cand, update = jnp.split(gates, 3, axis=-1)

@@ -160,8 +160,10 @@ def reward_calibration(run: Any) -> Path | None:
 
     Reads up to :data:`CALIBRATION_STEPS` newest steps of each stream of the queue (no
     sampling: the queue's RNG is left alone), runs the world model's posterior over them and
-    writes ``reward_calibration.npz`` (``predicted``, ``observed``, ``cont``, ``is_terminal``)
-    and ``reward_calibration.png``. None for agents without a reward predictor (VQ-VAE).
+    writes ``reward_calibration.npz`` (``predicted``, ``observed``, ``cont``, ``is_terminal``;
+    the one-step prior prediction error of o_t under the replayed and another action,
+    ``pred_replayed``, ``pred_other``, on the steps marked ``pred_valid``) and
+    ``reward_calibration.png``. None for agents without a reward predictor (VQ-VAE).
     """
     import jax
 
@@ -170,7 +172,9 @@ def reward_calibration(run: Any) -> Path | None:
     predict = make_reward_predictor(run.agent)
     if predict is None or len(run.queue) == 0:
         return None
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("pred", "obs", "cont", "term")}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("pred", "obs", "cont", "term", "step_err", "step_err_other", "step_valid")
+    }
     for stream in range(run.queue.num_streams):
         steps = run.queue.read_stream(stream)
         n = min(len(steps["reward"]), CALIBRATION_STEPS)
@@ -185,6 +189,9 @@ def reward_calibration(run: Any) -> Path | None:
         parts["cont"].append(np.asarray(out["cont"][0], np.float32))
         parts["obs"].append(np.asarray(steps["reward"][-n:], np.float32))
         parts["term"].append(np.asarray(steps["is_terminal"][-n:], bool))
+        parts["step_err"].append(np.asarray(out["pred_replayed"][0], np.float32))
+        parts["step_err_other"].append(np.asarray(out["pred_other"][0], np.float32))
+        parts["step_valid"].append(np.asarray(out["valid"][0], bool))
     if not parts["pred"]:
         return None
     data = {
@@ -192,6 +199,9 @@ def reward_calibration(run: Any) -> Path | None:
         "observed": np.concatenate(parts["obs"]),
         "cont": np.concatenate(parts["cont"]),
         "is_terminal": np.concatenate(parts["term"]),
+        "pred_replayed": np.concatenate(parts["step_err"]),
+        "pred_other": np.concatenate(parts["step_err_other"]),
+        "pred_valid": np.concatenate(parts["step_valid"]),
     }
     path = run.run_dir / "reward_calibration.npz"
     tmp = path.with_name(".reward_calibration.tmp.npz")
@@ -202,8 +212,11 @@ def reward_calibration(run: Any) -> Path | None:
 
 
 def calibration_summary(data: dict[str, np.ndarray]) -> dict[str, float]:
-    """Mean absolute error and correlation of predicted vs observed reward, and the mean
-    predicted continue probability on terminal and non-terminal steps."""
+    """Mean absolute error and correlation of predicted vs observed reward, the mean
+    predicted continue probability on terminal and non-terminal steps, and (where the data
+    has them) the mean one-step prediction error of o_t under the replayed action and under
+    another one (``action_gain``: the second over the first; 1 means the world model's
+    prediction ignores the action)."""
     pred, obs, term, cont = (
         data["predicted"],
         data["observed"],
@@ -217,6 +230,11 @@ def calibration_summary(data: dict[str, np.ndarray]) -> dict[str, float]:
     out["cont_elsewhere"] = float(cont[~term].mean()) if (~term).any() else float("nan")
     out["pred_at_terminal"] = float(pred[term].mean()) if term.any() else float("nan")
     out["obs_at_terminal"] = float(obs[term].mean()) if term.any() else float("nan")
+    if "pred_valid" in data and np.any(data["pred_valid"]):
+        valid = data["pred_valid"].astype(bool)
+        out["pred_replayed"] = float(data["pred_replayed"][valid].mean())
+        out["pred_other"] = float(data["pred_other"][valid].mean())
+        out["action_gain"] = out["pred_other"] / max(out["pred_replayed"], 1e-12)
     return out
 
 

@@ -146,6 +146,18 @@ def calibration_lines(run_dir: Path) -> list[str]:
         f"{stats['pred_at_terminal']:.3f}; predicted continue probability "
         f"{stats['cont_at_terminal']:.2f} at terminal steps, {stats['cont_elsewhere']:.2f} "
         "elsewhere.",
+        *(
+            [
+                "",
+                "One-step prediction of the next observation by the prior (decoder loss): "
+                f"{stats['pred_replayed']:.3f} under the replayed action, "
+                f"{stats['pred_other']:.3f} under another, a ratio of "
+                f"{stats['action_gain']:.3f} (1: the world model ignores the action, so "
+                "imagination holds no consequence of the actor's choice).",
+            ]
+            if "action_gain" in stats
+            else []
+        ),
         "",
     ]
 
