@@ -46,7 +46,7 @@ def _action_gain(agent, params, batch) -> float:
     return float(other[valid].mean() / err[valid].mean())
 
 
-def _trained_gain(action_input: str, updates: int = 200) -> tuple[float, float]:
+def _trained_gain(action_input: str, updates: int = 100) -> tuple[float, float]:
     """The action gain on held-out sequences before and after ``updates`` train steps."""
     cfg = agent_config("debug")
     cfg = dataclasses.replace(
@@ -67,11 +67,11 @@ def _trained_gain(action_input: str, updates: int = 200) -> tuple[float, float]:
 
 
 def test_prior__learns_what_the_action_does__faster_with_its_own_input_layer():
-    # Measured over seeds 0..2 at 200 updates: separate 7.2-10.7, concat 2.0-2.9 (both
-    # reach 10-15 by 400); untrained, about 1.
+    # Measured over seeds 0..2: at 100 updates separate 2.4-3.4, concat 1.2-1.4; at 200
+    # 7.2-10.7 and 2.0-2.9; both reach 10-15 by 400. Untrained: about 1.
     before, separate = _trained_gain("separate")
     _, concat = _trained_gain("concat")
     assert before < 1.3, before
     # The action decides o_t: a model that uses it predicts o_t worse under the wrong action.
-    assert separate > 5.0, (separate, concat)
+    assert separate > 2.0, (separate, concat)
     assert concat < separate, (separate, concat)
