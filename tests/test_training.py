@@ -40,7 +40,9 @@ def debug_config(run_dir, bundle, **kwargs) -> TrainConfig:
     return TrainConfig(**defaults)
 
 
-def test_train__debug_run_writes_the_whole_run_directory(tmp_path, bundle):
+def test_train__debug_run_writes_the_whole_run_directory_and_refuses_to_overwrite_it(
+    tmp_path, bundle
+):
     run_dir = tmp_path / "run"
     summary = train(debug_config(run_dir, bundle))
     for name in (
@@ -74,13 +76,10 @@ def test_train__debug_run_writes_the_whole_run_directory(tmp_path, bundle):
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["updates"] == 20 and timings["env_steps"] == 60
     assert (run_dir / "checkpoints" / "20").exists()
-
-
-def test_train__refuses_to_overwrite_a_run_without_resume(tmp_path, bundle):
-    run_dir = tmp_path / "run"
-    train(debug_config(run_dir, bundle, env_steps=30))
+    # A finished run is never overwritten: training into it again asks for --resume (this
+    # run's directory serves, rather than a second run of its own: a minute of CI less).
     with pytest.raises(ValueError, match="--resume"):
-        train(debug_config(run_dir, bundle, env_steps=30))
+        train(debug_config(run_dir, bundle))
 
 
 def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):

@@ -30,7 +30,10 @@ TASKS = ("hanoiworld/delayed", "hanoiworld/bandit")
 _RSSM = {
     "agent_config": {
         "world_model": {"lr": 1e-3},
-        "actor_critic": {"actor_lr": 1e-3, "critic_lr": 1e-3},
+        # Actor 3e-4, not 1e-3: with the RSSM's separate action layer, hanoiworld at 1e-3 took
+        # the bandit's three cues to an entropy of 0.07 with one cue wrong (seed 0: 2.40 of 4);
+        # at 3e-4 it returns 4.0 on seeds 0 and 1.
+        "actor_critic": {"actor_lr": 3e-4, "critic_lr": 1e-3},
         # B2 (the debug preset's) is too noisy a batch to learn the cue-action relation.
         "batch_size": 16,
     }
