@@ -95,7 +95,12 @@ def _zero(x):
 
 @pytest.fixture(scope="module")
 def cfg():
-    return agent_config("debug")
+    # The RSSM of the reference numbers (4c343e5) fed the action through the concatenated
+    # input layer; what these tests check is that the registries leave a step unchanged.
+    debug = agent_config("debug")
+    return dataclasses.replace(
+        debug, world_model=dataclasses.replace(debug.world_model, action_input="concat")
+    )
 
 
 @pytest.fixture(scope="module")
