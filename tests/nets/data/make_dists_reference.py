@@ -32,7 +32,11 @@ LATENT_SHAPE = (2, 3, 32, 32)  # [B, T, S, K], the paper's 32 x 32 latents
 UNIMIX = 0.01
 ACTOR_BATCH, ACTIONS = 7, 5
 NORMAL_BATCH, NORMAL_DIMS = 6, 2
-RSSM_CFG = WorldModelConfig(deter=24, hidden=16, stoch=8, classes=32, units=16, layers=1)
+# The stored reference was made with the action concatenated to z before the GRU's input layer
+# (before WorldModelConfig.action_input existed); the numerics it guards are the same either way.
+RSSM_CFG = WorldModelConfig(
+    deter=24, hidden=16, stoch=8, classes=32, units=16, layers=1, action_input="concat"
+)
 RSSM_BATCH, RSSM_STEPS, RSSM_EMBED, RSSM_HORIZON = 2, 5, 12, 3
 
 
