@@ -63,7 +63,8 @@ def init_ray(
 
     Args:
         address: a cluster's address (``ray start --head`` prints it; ``"auto"`` finds a local
-            one); None starts a local cluster with ``num_cpus``.
+            one); None starts a new local cluster with ``num_cpus``, even where another one
+            is already running on this machine.
         num_cpus: CPUs of a local cluster (default: all of this machine's).
         include_dashboard: start the dashboard (off: it costs memory and a port).
         kwargs: passed to ``ray.init``.
@@ -85,7 +86,9 @@ def init_ray(
     if ray.is_initialized():
         return False
     ray.init(
-        address=address,
+        # "local" always starts a cluster of this process's own: with None, ray.init joins any
+        # cluster already running on the machine (another job's, with its own auth token).
+        address="local" if address is None else address,
         num_cpus=num_cpus,
         include_dashboard=include_dashboard,
         runtime_env={"env_vars": worker_env()},
