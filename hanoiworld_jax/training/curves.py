@@ -173,7 +173,7 @@ def reward_calibration(run: Any) -> Path | None:
     if predict is None or len(run.queue) == 0:
         return None
     parts: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("pred", "obs", "cont", "term", "step_err", "step_err_other", "step_valid")
+        k: [] for k in ("pred", "obs", "cont", "term", "pred_replayed", "pred_other", "pred_valid")
     }
     for stream in range(run.queue.num_streams):
         steps = run.queue.read_stream(stream)
@@ -189,9 +189,9 @@ def reward_calibration(run: Any) -> Path | None:
         parts["cont"].append(np.asarray(out["cont"][0], np.float32))
         parts["obs"].append(np.asarray(steps["reward"][-n:], np.float32))
         parts["term"].append(np.asarray(steps["is_terminal"][-n:], bool))
-        parts["step_err"].append(np.asarray(out["pred_replayed"][0], np.float32))
-        parts["step_err_other"].append(np.asarray(out["pred_other"][0], np.float32))
-        parts["step_valid"].append(np.asarray(out["valid"][0], bool))
+        for name in ("pred_replayed", "pred_other"):
+            parts[name].append(np.asarray(out[name][0], np.float32))
+        parts["pred_valid"].append(np.asarray(out["valid"][0], bool))
     if not parts["pred"]:
         return None
     data = {
@@ -199,9 +199,7 @@ def reward_calibration(run: Any) -> Path | None:
         "observed": np.concatenate(parts["obs"]),
         "cont": np.concatenate(parts["cont"]),
         "is_terminal": np.concatenate(parts["term"]),
-        "pred_replayed": np.concatenate(parts["step_err"]),
-        "pred_other": np.concatenate(parts["step_err_other"]),
-        "pred_valid": np.concatenate(parts["step_valid"]),
+        **{k: np.concatenate(parts[k]) for k in ("pred_replayed", "pred_other", "pred_valid")},
     }
     path = run.run_dir / "reward_calibration.npz"
     tmp = path.with_name(".reward_calibration.tmp.npz")
