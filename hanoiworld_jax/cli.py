@@ -54,7 +54,7 @@ def evaluate(cfg: EvalConfig) -> int:
             summary = run_evaluation(cfg, progress=on_episode)
         finally:
             bar.close()
-    print(markdown_table([(cfg.task, summary["policy"], summary)]), end="")
+    print(markdown_table([(summary["task"], summary["policy"], summary)]), end="")
     print(f"written to {cfg.out_dir}")
     return 0
 

@@ -79,9 +79,10 @@ class EpisodeRecord:
 class EvalConfig:
     """Evaluate a policy for N episodes on fixed seeds and write the paper's two tables."""
 
-    task: str = "merge"
+    task: str | None = None
     """Task name: highway, merge, roundabout, highway-fast, merge-fast, roundabout-fast; or a
-    gymnasium id / package.module:callable with 64x64x3 uint8 frames (e.g. hanoiworld/bandit)."""
+    gymnasium id / package.module:callable with 64x64x3 uint8 frames (e.g. hanoiworld/bandit).
+    Default: with --run-dir the task the run trained on, otherwise merge."""
     policy: str = "slower"
     """Scripted policy (random, idle, slower, safe; circle for continuous highway; only random
     on a task that is not a driving task)."""
@@ -91,8 +92,9 @@ class EvalConfig:
     """Seed of the first episode."""
     reward: Literal["paper", "env"] = "paper"
     """Reward mode that `reward` in the tables refers to (both returns are always recorded)."""
-    action: Literal["discrete", "continuous"] = "discrete"
-    """Action space (continuous only on the highway tasks)."""
+    action: Literal["discrete", "continuous"] | None = None
+    """Action space (continuous only on the highway tasks). Default: with --run-dir the run's,
+    otherwise discrete."""
     out: Path | None = None
     """Output directory (default: runs/eval/<task>_<policy>_seed<seed>)."""
     video_episodes: int = 0
@@ -112,13 +114,20 @@ class EvalConfig:
     """With --backend ray: evaluation actors (one CPU each)."""
 
     def __post_init__(self) -> None:
+        # Without a run directory the defaults are fixed here; with one, evaluate_run fills
+        # them from the run's config.json (evaluating on another task is allowed, and warned).
+        if self.run_dir is None:
+            if self.task is None:
+                object.__setattr__(self, "task", "merge")
+            if self.action is None:
+                object.__setattr__(self, "action", "discrete")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.video_episodes < 0:
             raise ValueError(f"video_episodes must be >= 0, got {self.video_episodes}")
         if self.reward not in ("paper", "env"):
             raise ValueError(f"reward must be 'paper' or 'env', got {self.reward!r}")
-        if self.action not in ("discrete", "continuous"):
+        if self.action not in ("discrete", "continuous", None):
             raise ValueError(f"action must be 'discrete' or 'continuous', got {self.action!r}")
         if self.video_format not in ("mp4", "gif"):
             raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
@@ -131,13 +140,16 @@ class EvalConfig:
 
     @property
     def out_dir(self) -> Path:
+        """Where the records go: ``--out``; else ``<run-dir>/eval_seed<seed>`` for a trained
+        agent, ``runs/eval/<task>_<policy>_seed<seed>`` for a scripted policy."""
         if self.out is not None:
             return Path(self.out)
+        if self.run_dir is not None:
+            return Path(self.run_dir) / f"eval_seed{self.seed}"
         from hanoiworld_jax.envs import resolve_task
 
-        name = "agent" if self.run_dir is not None else self.policy
         task = resolve_task(self.task).safe_name  # gymnasium ids hold "/" and ":"
-        return Path("runs") / "eval" / f"{task}_{name}_seed{self.seed}"
+        return Path("runs") / "eval" / f"{task}_{self.policy}_seed{self.seed}"
 
 
 def run_episode(

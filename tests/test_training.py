@@ -176,10 +176,12 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["agent"]["world_model"]["deter"] == 24
     assert saved["agent_overrides"] == {"agent_config.world_model.deter": 24}
-    summary = evaluate_run(
-        EvalConfig(task="highway-fast", run_dir=run_dir, episodes=1, seed=5, render=True)
-    )
+    # No --task: the run's own (highway-fast), not the scripted evaluation's default (merge).
+    cfg = EvalConfig(run_dir=run_dir, episodes=1, seed=5, render=True)
+    assert cfg.out_dir == run_dir / "eval_seed5"
+    summary = evaluate_run(cfg)
     assert summary["policy"] == "hanoiworld" and summary["seeds"] == [5]
+    assert summary["task"] == "highway-fast" and summary["action"] == "discrete"
     assert (run_dir / "eval_seed5" / "summary.json").exists()
 
 

@@ -142,6 +142,11 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
     saved = json.loads(config_path.read_text())
     train_cfg = train_config_from_json(saved["train"])
+    eval_cfg = dataclasses.replace(
+        eval_cfg,
+        task=train_cfg.task if eval_cfg.task is None else eval_cfg.task,
+        action=train_cfg.action if eval_cfg.action is None else eval_cfg.action,
+    )
     if eval_cfg.task != train_cfg.task:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
     obs = setup_observation(train_cfg, saved["encoder_bundle"])
@@ -165,7 +170,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     policy = EvalAgentPolicy(
         agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
     )
-    cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out or run_dir / f"eval_seed{eval_cfg.seed}")
+    cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out_dir)
     env_factory, needs_frames = eval_env_factory(obs)
     runner = None
     if cfg.backend == "ray":
