@@ -31,12 +31,13 @@ The evaluation protocol's episodes run on the same actors (:meth:`CollectorActor
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,16 +74,21 @@ def bundle_files(path: str | Path | None) -> dict[str, bytes] | None:
     }
 
 
-def write_bundle(files: dict[str, bytes] | None) -> str | None:
-    """Writes shipped bundle files into a fresh temporary directory; returns its path."""
+@contextlib.contextmanager
+def written_bundle(files: dict[str, bytes] | None) -> Iterator[str | None]:
+    """Writes shipped bundle files into a temporary directory for ``load_bundle``; yields its
+    path (None without files) and removes it on exit: the bundle is read whole when loaded,
+    and an actor that kept it would leave one directory in /tmp per actor per run."""
     if files is None:
-        return None
-    root = Path(tempfile.mkdtemp(prefix="hanoiworld-bundle-"))
-    for rel, data in files.items():
-        target = root / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_bytes(data)
-    return str(root)
+        yield None
+        return
+    with tempfile.TemporaryDirectory(prefix="hanoiworld-bundle-") as tmp:
+        root = Path(tmp)
+        for rel, data in files.items():
+            target = root / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data)
+        yield str(root)
 
 
 # --------------------------------------------------------------------------- the actor side
@@ -182,8 +188,8 @@ class CollectorActor:
             import ray
 
             files = ray.get(files[0])
-        self.bundle_path = write_bundle(files)
-        self.obs = setup_observation(setup.train_cfg, self.bundle_path)
+        with written_bundle(files) as bundle_path:
+            self.obs = setup_observation(setup.train_cfg, bundle_path)
         self.agent = build_agent(setup.train_cfg, self.obs)
         self.api = agent_module(self.agent)
         self.act_fn = self.api.make_act_fn(self.agent)

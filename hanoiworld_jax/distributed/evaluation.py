@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hanoiworld_jax.distributed.collectors import make_eval_env, run_items, write_bundle
+from hanoiworld_jax.distributed.collectors import make_eval_env, run_items, written_bundle
 from hanoiworld_jax.distributed.runtime import (
     init_ray,
     pin_current_process,
@@ -56,7 +56,8 @@ class AgentPolicyFactory:
         from hanoiworld_jax.training.observation import setup_observation
         from hanoiworld_jax.training.policies import EvalAgentPolicy
 
-        obs = setup_observation(self.train_cfg, write_bundle(self.bundle))
+        with written_bundle(self.bundle) as bundle_path:
+            obs = setup_observation(self.train_cfg, bundle_path)
         agent = build_agent(self.train_cfg, obs)
         act_fn = agent_module(agent).make_act_fn(agent)
         key = jax.numpy.asarray(self.key, jax.numpy.uint32)
