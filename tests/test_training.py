@@ -15,7 +15,7 @@ from hanoiworld_jax.envs import ACTION_NAMES
 from hanoiworld_jax.evaluation import EvalConfig
 from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.replay import TransitionQueue
-from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, evaluate_run, train
+from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, curves, evaluate_run, train
 
 
 @pytest.fixture(scope="module")
@@ -110,6 +110,9 @@ def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     assert [r["warmup"] for r in actions][:2] == [1.0, 1.0] and actions[-1]["warmup"] == 0.0
     for name in ("learning_curve.png", "actions.png", "reward_calibration.png"):
         assert (run_dir / name).exists(), name
+    # The figure's star: the final evaluation, at the run's last env step.
+    final = curves._final_evaluation(run_dir, default_step=0)
+    assert final is not None and final["step"] == 60 and final["summary"]["seeds"] == [100_000]
     report = (run_dir / "report.md").read_text()
     assert "## Learning curve" in report and "Learning bar on highway-fast" in report
     assert "## Reward head calibration" in report

@@ -251,6 +251,22 @@ def _floors(task: str, reward_key: str) -> dict[str, tuple[float, float]]:
     }
 
 
+def _final_evaluation(run_dir: Path, *, default_step: int) -> dict[str, Any] | None:
+    """The run's final held-out evaluation (``eval/summary.json``) and the env step it was
+    made at (``timings.json``'s, written with it; ``default_step`` without it); None before."""
+    import json
+
+    try:
+        summary = json.loads((run_dir / "eval" / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        step = int(json.loads((run_dir / "timings.json").read_text())["env_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        step = default_step
+    return {"summary": summary, "step": step}
+
+
 def plot_learning_curve(run_dir: str | Path) -> Path | None:
     """``learning_curve.png``: held-out greedy return (paper and env reward) and collision rate
     against env steps, with the task's scripted floors as horizontal lines and the learning
@@ -278,9 +294,16 @@ def plot_learning_curve(run_dir: str | Path) -> Path | None:
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
     xs = [r["step"] for r in records]
     bar = floor_bar(task)
+    final = _final_evaluation(run_dir, default_step=xs[-1])
     for ax, key in zip(axes.flat, panels, strict=True):
         ys = [r.get(key) for r in records]
         ax.plot(xs, ys, "o-", lw=1.6, color="C0", label="agent (greedy)")
+        if final is not None and final["summary"].get(key) is not None:
+            stat, n = final["summary"][key], final["summary"]["episodes"]
+            ax.errorbar(
+                final["step"], stat["mean"], yerr=stat["std"] / max(n, 1) ** 0.5, fmt="*",
+                ms=11, color="C0", mec="k", capsize=3, label=f"final ({n} episodes, ± s.e.)",
+            )  # fmt: skip
         floors = _floors(task, key)
         for i, (name, (reward, cr)) in enumerate(sorted(floors.items())):
             value = cr if key == "collision_rate" else reward
@@ -294,11 +317,10 @@ def plot_learning_curve(run_dir: str | Path) -> Path | None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     n = records[-1].get("updates")
-    fig.suptitle(
-        f"held-out greedy evaluation during training ({task}; last point: update "
-        f"{int(n) if n is not None else '?'})",
-        fontsize=10,
-    )
+    title = f"held-out greedy evaluation during training ({task}; last curve point: update "
+    title += f"{int(n) if n is not None else '?'}"
+    title += "; star: the final evaluation)" if final is not None else ")"
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path = run_dir / "learning_curve.png"
     tmp = run_dir / ".learning_curve.tmp.png"
