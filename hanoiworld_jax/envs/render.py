@@ -1,11 +1,14 @@
 """Off-screen 64x64 RGB frames from highway-env's own renderer. Host code.
 
-highway-env draws with pygame. Two traps, both handled here:
+highway-env draws with pygame. Three traps, all handled here:
 
 * ``SDL_VIDEODRIVER=dummy`` makes highway-env's ``EnvViewer`` skip all drawing (all-black
   frames); ``offscreen`` draws into memory without a display. :func:`ensure_offscreen_video`
   sets ``offscreen`` when the variable is unset or ``dummy`` (warning in the latter case). It runs
   when ``hanoiworld_jax.envs`` is imported, before pygame is, and again before each viewer.
+* SDL catches SIGTERM (it queues a quit event and the process goes on), so a rendering
+  process ignored ``kill``; :func:`ensure_offscreen_video` also sets
+  ``SDL_NO_SIGNAL_HANDLERS=1``.
 * ``env.render()`` turns on highway-env's auto-rendering of every simulation sub-step, which is
   slow. We never call it: :class:`FrameRenderer` owns a private ``EnvViewer`` and draws once per
   policy step.
@@ -52,6 +55,11 @@ def ensure_offscreen_video() -> None:
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     # pygame prints a banner on import unless told not to.
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    # SDL's init installs a SIGTERM handler that only queues an SDL_QUIT event, which nothing
+    # here reads: after the first rendered frame `kill PID` (or a scheduler's preemption
+    # notice, or `timeout`) no longer stopped a training run. Python's default (terminate)
+    # stays; a run's checkpoints survive a kill by design (hanoiworld_jax.checkpoint).
+    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 
 @dataclasses.dataclass(frozen=True)

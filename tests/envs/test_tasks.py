@@ -209,3 +209,34 @@ def test_ensure_offscreen_video__replaces_dummy_with_warning(monkeypatch):
     monkeypatch.setenv("SDL_VIDEODRIVER", "x11")  # a real driver the user chose is kept
     ensure_offscreen_video()
     assert os.environ["SDL_VIDEODRIVER"] == "x11"
+
+
+_RENDER_THEN_WAIT = """
+import sys, time
+from hanoiworld_jax.envs import make_env
+env = make_env("highway-fast", render=True)
+env.reset(seed=0)
+env.step(1)
+print("rendered", flush=True)
+time.sleep(60)
+"""
+
+
+def test_rendering_process__still_dies_on_sigterm():
+    # SDL's init catches SIGTERM (it queues an SDL_QUIT event nobody reads): before
+    # SDL_NO_SIGNAL_HANDLERS a training run that had rendered one frame ignored `kill`.
+    import signal
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _RENDER_THEN_WAIT], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert proc.stdout.readline().strip() == "rendered"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == -signal.SIGTERM
+    finally:
+        proc.kill()
+        proc.wait()
