@@ -84,7 +84,7 @@ class Budget:
 
     tasks: tuple[str, ...]
     preset: str
-    """Run preset (sizes and defaults): debug, quick or paper."""
+    """Run preset (sizes and defaults): debug, quick, long or paper."""
     env_steps: dict[str, int]
     """Env steps per agent (``"*"`` for all)."""
     eval_episodes: int
@@ -123,6 +123,14 @@ BUDGETS: dict[str, Budget] = {
         tasks=("highway-fast", "merge-fast", "roundabout-fast"),
         preset="quick",
         env_steps={"*": 4000},
+        eval_episodes=50,
+    ),
+    # The long preset's own schedule (8000 env steps, train ratio 256, 3750 updates), 3 seeds,
+    # 50 held-out episodes each.
+    "long": Budget(
+        tasks=("highway-fast", "merge-fast", "roundabout-fast"),
+        preset="long",
+        env_steps={"*": 8000},
         eval_episodes=50,
     ),
     # The paper's budgets (its section on training): 100k env steps for DreamerV3 and VQ-VAE,

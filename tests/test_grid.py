@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -86,13 +87,21 @@ def test_budgets__paper_uses_the_papers_step_budgets():
     cpu = grid.BUDGETS["cpu"]
     assert len({cpu.steps_for(a) for a in grid.AGENTS}) == 1  # equal for every agent
     assert len(cpu.seeds) >= 3 and len(cpu.seeds) * cpu.eval_episodes >= 100
-    # The learning issue's table: the quick preset's own schedule, 3 seeds x 50 episodes.
-    quick = grid.BUDGETS["quick"]
-    config = grid.train_config(grid.RunSpec("hanoiworld", "merge-fast", 1), quick, Path("g"))
-    schedule, preset = config.schedule, RUN_PRESETS["quick"]
-    assert (schedule.env_steps, schedule.train_ratio) == (preset.env_steps, preset.train_ratio)
-    assert schedule.eval_every == preset.eval_every > 0
-    assert quick.seeds == (0, 1, 2) and quick.eval_episodes == 50
+    # The learning issue's tables: the quick and long presets' own schedules, 3 seeds x 50
+    # episodes; long is quick's networks with its world model at lr 3e-4.
+    for name in ("quick", "long"):
+        budget = grid.BUDGETS[name]
+        config = grid.train_config(grid.RunSpec("hanoiworld", "merge-fast", 1), budget, Path("g"))
+        schedule, preset = config.schedule, RUN_PRESETS[name]
+        assert (schedule.env_steps, schedule.train_ratio) == (preset.env_steps, preset.train_ratio)
+        assert schedule.eval_every == preset.eval_every > 0
+        assert budget.seeds == (0, 1, 2) and budget.eval_episodes == 50
+    spec = grid.RunSpec("hanoiworld", "highway-fast", 0)
+    long_agent = grid.train_config(spec, grid.BUDGETS["long"], Path("g")).agent_settings()
+    quick_agent = grid.train_config(spec, grid.BUDGETS["quick"], Path("g")).agent_settings()
+    assert long_agent.world_model.lr == 3e-4 and quick_agent.world_model.lr == 1e-4
+    assert dataclasses.replace(long_agent.world_model, lr=1e-4) == quick_agent.world_model
+    assert long_agent.actor_critic == quick_agent.actor_critic
 
 
 def test_run_grid__rejects_unknown_agent(tmp_path):

@@ -228,11 +228,19 @@ PRESETS: dict[str, AgentConfig] = {
     ),
     "paper": AgentConfig(),
 }
+# ``long``: the quick networks with the world model at lr 3e-4 instead of 1e-4, for the
+# ``long`` run preset's 3750 updates. At 1e-4 the quick reward head was still constant after
+# 875 updates (correlation 0.08 with the observed reward on replay, README "Deviations"); at
+# 3e-4 with the separate action layer highway-fast's held-out curve left the idle floor.
+PRESETS["long"] = dataclasses.replace(
+    PRESETS["quick"],
+    world_model=dataclasses.replace(PRESETS["quick"].world_model, lr=3e-4),
+)
 """Named sizes; ``paper`` is the dataclass defaults."""
 
 
 def agent_config(name: str) -> AgentConfig:
-    """The named preset ("debug", "quick" or "paper")."""
+    """The named preset ("debug", "quick", "long" or "paper")."""
     if name not in PRESETS:
         raise ValueError(f"unknown agent preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]

@@ -80,6 +80,7 @@ class PixelConfig:
 PIXEL_PRESETS: dict[str, PixelConfig] = {
     "debug": PixelConfig(depth=4),
     "quick": PixelConfig(depth=8),
+    "long": PixelConfig(depth=8),  # the long run preset changes the schedule only
     "paper": PixelConfig(depth=32),
 }
 """CNN sizes matching :data:`hanoiworld_jax.agents.config.PRESETS` by name."""

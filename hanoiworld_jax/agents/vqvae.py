@@ -174,6 +174,7 @@ VQ_PRESETS: dict[str, VQAgentConfig] = {
     # 16 rollouts of 50 steps, 4 epochs.
     "paper": VQAgentConfig(),
 }  # fmt: skip
+VQ_PRESETS["long"] = VQ_PRESETS["quick"]  # the long run preset changes the schedule only
 """Named sizes, matching :data:`hanoiworld_jax.agents.config.PRESETS` by name."""
 
 

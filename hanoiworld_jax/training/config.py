@@ -99,6 +99,24 @@ RUN_PRESETS: dict[str, RunPreset] = {
         eval_every=250,
         curve_episodes=5,
     ),
+    # Twice quick's env steps at twice its train ratio (3750 updates against 875), quick's
+    # networks and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]).
+    # About 40 min alone on 2 cores, 60-70 min with two runs side by side.
+    "long": RunPreset(
+        agent_size="long",
+        encoder_preset="quick",
+        env_steps=8000,
+        warmup_steps=500,
+        train_ratio=256.0,
+        num_envs=1,
+        collect_chunk=32,
+        replay_capacity=100_000,
+        eval_episodes=50,
+        checkpoint_every=200,
+        log_every=10,
+        eval_every=250,
+        curve_episodes=5,
+    ),
     "paper": RunPreset(
         agent_size="paper",
         encoder_preset="default",
@@ -129,8 +147,9 @@ class TrainConfig:
     registered id (the toy tasks hanoiworld/bandit, hanoiworld/delayed) or
     package.module:callable returning a gymnasium.Env (such a task trains on its env's reward;
     --action must name its action space)."""
-    preset: Literal["debug", "quick", "paper"] = "quick"
-    """Budget and sizes: debug (seconds, tests), quick (<= 30 min on 2 CPU cores), paper."""
+    preset: Literal["debug", "quick", "long", "paper"] = "quick"
+    """Budget and sizes: debug (seconds, tests), quick (<= 30 min on 2 CPU cores), long (quick's
+    networks, 8000 env steps, 3750 updates: about 40 min alone on 2 cores), paper."""
     seed: int = 0
     """Root seed: network init, collection seeds (seed*1000 + ...), RNG keys."""
     encoder: Path | None = None
