@@ -28,6 +28,10 @@ from benchmarks import common
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# One xdist group: the module-scoped smoke run (about 100 s) then runs once, on one worker;
+# spread over both workers, each computed it (two of the suite's slowest setups in CI).
+pytestmark = pytest.mark.xdist_group("benchmarks")
+
 EXPECTED_NAMES = {
     # --smoke runs the full step only; the other parts are traced below (compiles cost 5-15 s).
     "train_step": {"train_step/full"},

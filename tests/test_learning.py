@@ -71,6 +71,10 @@ def test_hanoiworld_learns_the_contextual_bandit(tmp_path, monkeypatch):
     _learns("hanoiworld", "hanoiworld/bandit", tmp_path, monkeypatch)
 
 
-# dreamerv3 is not in CI: at B16 x T8 its CNN makes the debug update about 0.25 s, several
-# minutes a run (training.known_answer says what it reached); `python
+def test_dreamerv3_learns_the_delayed_consequence(tmp_path, monkeypatch):
+    # The pixel agent costs about 0.25 s per debug update (its CNN): the longest test here.
+    _learns("dreamerv3", "hanoiworld/delayed", tmp_path, monkeypatch)
+
+
+# dreamerv3 on the bandit is not in CI (another 1200-step pixel run); `python
 # experiments/known_answer.py --agents dreamerv3` runs it through the same configuration.

@@ -7,14 +7,16 @@ greedy evaluation on held-out seeds must reach (:func:`bar`).
 
 Measured (issue 16; 2-core CPU, seed 0, 20 held-out episodes): at the debug preset's B2 x T8
 no RSSM agent learned either task in 760 updates (the batch is too noisy; dreamerv3 1.25 of 4
-on the bandit); at B16 x T8 dreamerv3 learned two of the bandit's three contexts (2.8) but
-costs about 0.25 s per update there (its CNN), several minutes a run, so it is not in CI; on
-the delayed task (B16, 760 updates, 336 s) it ends at -0.10 with actor lr 1e-3 and 3e-4 alike:
-its posterior predicts the rewards (correlation 0.96 on replay) but its prior does not, so the
-imagined final reward is about 0 under either action and the actor picks one lane whatever the
-cue. hanoiworld at B16 returns 1.2 on the bandit with a raw embedding and, with the standardised
+on the bandit); at B16 x T8 dreamerv3 learned two of the bandit's three contexts (2.8).
+hanoiworld at B16 returns 1.2 on the bandit with a raw embedding and, with the standardised
 one (:func:`hanoiworld_jax.encoder.bundle.embedding_statistics`), 0.9 on the delayed task (800
-env steps) and 4.0 on the bandit (1200 env steps).
+env steps) and 4.0 on the bandit (1200 env steps). dreamerv3 on the delayed task ended at
+-0.10 (one lane whatever the cue) while the RSSM concatenated the action with z (its prior's
+imagined final reward was about 0 under either action); with the action's own input layer
+(``WorldModelConfig.action_input = "separate"``) it returns 1.00 at 800 env steps (760
+updates, 772 s on the shared machine; at 500 env steps still -0.10) and -0.10 with the actor's
+learning rate at 1e-9. It costs about 0.25 s per debug update (its CNN): the bandit (1200 env
+steps) is left out of CI for it.
 """
 
 from __future__ import annotations
