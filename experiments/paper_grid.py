@@ -11,9 +11,9 @@ quick sizes; 1500 env steps (300 random) and train ratio 32 for every agent; 3 s
 episodes per seed),
 ``quick`` (the same tasks; the quick preset's own schedule, 4000 env steps at train ratio 128;
 3 seeds; 50 evaluation episodes per seed), ``long`` (the long preset's: 8000 env steps at train
-ratio 256, world model lr 3e-4; 3 seeds; 50 episodes), ``paper`` (highway, merge, roundabout; paper sizes;
-100k env steps for DreamerV3 and VQ-VAE, 5000 for HanoiWorld; 100 evaluation episodes; meant
-for a GPU), ``smoke`` (a minute).
+ratio 256, world model lr 3e-4; 3 seeds; 50 episodes), ``paper`` (highway, merge, roundabout;
+paper sizes; 100k env steps for DreamerV3 and VQ-VAE, 5000 for HanoiWorld; 100 evaluation
+episodes; meant for a GPU), ``smoke`` (a minute).
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
 kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
 ``--backend ray`` runs each (agent, task, seed) as a Ray task (the optional extra ``.[ray]``) on a

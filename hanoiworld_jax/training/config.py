@@ -99,24 +99,6 @@ RUN_PRESETS: dict[str, RunPreset] = {
         eval_every=250,
         curve_episodes=5,
     ),
-    # Twice quick's env steps at twice its train ratio (3750 updates against 875), quick's
-    # networks and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]).
-    # About 40 min alone on 2 cores, 60-70 min with two runs side by side.
-    "long": RunPreset(
-        agent_size="long",
-        encoder_preset="quick",
-        env_steps=8000,
-        warmup_steps=500,
-        train_ratio=256.0,
-        num_envs=1,
-        collect_chunk=32,
-        replay_capacity=100_000,
-        eval_episodes=50,
-        checkpoint_every=200,
-        log_every=10,
-        eval_every=250,
-        curve_episodes=5,
-    ),
     "paper": RunPreset(
         agent_size="paper",
         encoder_preset="default",
@@ -132,6 +114,12 @@ RUN_PRESETS: dict[str, RunPreset] = {
         log_every=20,
     ),
 }
+# Twice quick's env steps at twice its train ratio (3750 updates against 875), quick's networks
+# and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]). About 40 min alone
+# on 2 cores, 60-70 min with two runs side by side.
+RUN_PRESETS["long"] = dataclasses.replace(
+    RUN_PRESETS["quick"], agent_size="long", env_steps=8000, train_ratio=256.0
+)
 
 
 @dataclasses.dataclass(frozen=True)
