@@ -105,6 +105,10 @@ class EvalConfig:
     """Render frames; default: only when the policy needs them or a video is recorded."""
     run_dir: Path | None = None
     """Evaluate the trained agent of this run directory instead of a scripted policy."""
+    sample: bool = False
+    """With --run-dir: draw the agent's actions from its policy (DreamerV3's own evaluation)
+    instead of taking the mode (greedy, the default and what training's evaluations use);
+    seeded per episode. Records go to <run-dir>/eval_sample_seed<S>."""
     backend: Literal["local", "ray"] = "local"
     """Where the episodes run: local (one env in this process) or ray (spread over
     --ray-workers actors, the same records; needs pip install -e '.[ray]')."""
@@ -131,6 +135,8 @@ class EvalConfig:
             raise ValueError(f"action must be 'discrete' or 'continuous', got {self.action!r}")
         if self.video_format not in ("mp4", "gif"):
             raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
+        if self.sample and self.run_dir is None:
+            raise ValueError("--sample is for a trained agent: give --run-dir")
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
         if self.backend != "ray" and self.ray_address is not None:
@@ -145,7 +151,8 @@ class EvalConfig:
         if self.out is not None:
             return Path(self.out)
         if self.run_dir is not None:
-            return Path(self.run_dir) / f"eval_seed{self.seed}"
+            mode = "sample_" if self.sample else ""
+            return Path(self.run_dir) / f"eval_{mode}seed{self.seed}"
         from hanoiworld_jax.envs import resolve_task
 
         task = resolve_task(self.task).safe_name  # gymnasium ids hold "/" and ":"
@@ -402,6 +409,7 @@ def run_evaluation(
         policy=name,
         reward_mode=cfg.reward,
         action=cfg.action,
+        action_choice="sample" if cfg.sample else "mode",
         first_seed=cfg.seed,
         wall_seconds=time.perf_counter() - start,
         env_steps=int(sum(r.length for r in records)),

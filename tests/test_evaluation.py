@@ -108,6 +108,8 @@ def test_eval_config__rejects_bad_values():
         EvalConfig(episodes=0)
     with pytest.raises(ValueError, match="reward"):
         EvalConfig(reward="shaped")
+    with pytest.raises(ValueError, match="--sample is for a trained agent"):
+        EvalConfig(sample=True)
 
 
 def test_summarize__empty_is_an_error():

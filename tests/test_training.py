@@ -185,7 +185,18 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     summary = evaluate_run(cfg)
     assert summary["policy"] == "hanoiworld" and summary["seeds"] == [5]
     assert summary["task"] == "highway-fast" and summary["action"] == "discrete"
+    assert summary["action_choice"] == "mode"
     assert (run_dir / "eval_seed5" / "summary.json").exists()
+    # --sample draws the actions (seeded per episode: the same records twice), in its own dir.
+    sampled = [
+        evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=5, sample=True, out=out))
+        for out in (tmp_path / "s1", tmp_path / "s2")
+    ]
+    assert sampled[0]["action_choice"] == "sample"
+    assert (tmp_path / "s1" / "episodes.jsonl").read_text() == (
+        tmp_path / "s2" / "episodes.jsonl"
+    ).read_text()
+    assert EvalConfig(run_dir=run_dir, sample=True).out_dir == run_dir / "eval_sample_seed0"
 
 
 def test_train__dreamerv3_debug_run_replays_frames(tmp_path):

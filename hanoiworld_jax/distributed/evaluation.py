@@ -47,6 +47,8 @@ class AgentPolicyFactory:
     bundle: dict[str, bytes] | None
     params: Any
     key: tuple[int, ...]
+    sample: bool = False
+    """Draw actions from the policy instead of its mode (``EvalAgentPolicy``)."""
 
     def __call__(self) -> Any:
         import jax
@@ -61,7 +63,8 @@ class AgentPolicyFactory:
         agent = build_agent(self.train_cfg, obs)
         act_fn = agent_module(agent).make_act_fn(agent)
         key = jax.numpy.asarray(self.key, jax.numpy.uint32)
-        return EvalAgentPolicy(agent, act_fn, jax.device_put(self.params), obs, key)
+        params = jax.device_put(self.params)
+        return EvalAgentPolicy(agent, act_fn, params, obs, key, sample=self.sample)
 
 
 def scripted_policy_factory(name: str, *, action: str, seed: int, scripted: bool) -> Callable:

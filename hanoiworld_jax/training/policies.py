@@ -82,16 +82,27 @@ class AgentPolicy:
 class EvalAgentPolicy:
     """A trained agent in the evaluation protocol: ``reset(seed)``, ``act(obs, env)``.
 
-    Greedy (the policy's mode); each episode starts from the RSSM's initial state. ``act``
-    gets the env's observation: a frame, or the kinematics control's state vector ``[D]``
-    (which passes through unchanged: no clip history, no encoder).
+    Greedy (the policy's mode) unless ``sample``: then actions are drawn from the policy with
+    a key folded from the episode's seed, so a sampled evaluation is reproducible too. Each
+    episode starts from the RSSM's initial state. ``act`` gets the env's observation: a frame,
+    or the kinematics control's state vector ``[D]`` (which passes through unchanged: no clip
+    history, no encoder).
     """
 
-    def __init__(self, agent: Any, act_fn: Any, params: Any, obs: Observation, key: Any) -> None:
+    def __init__(
+        self,
+        agent: Any,
+        act_fn: Any,
+        params: Any,
+        obs: Observation,
+        key: Any,
+        *,
+        sample: bool = False,
+    ) -> None:
         from hanoiworld_jax.encoder.clips import FrameHistory
 
         self.agent, self.act_fn, self.params, self.obs = agent, act_fn, params, obs
-        self.key = key
+        self.key, self.sample = key, sample
         self.history = FrameHistory(obs.clip_frames)
         self.policy: AgentPolicy | None = None
         self.first = True
@@ -105,7 +116,7 @@ class EvalAgentPolicy:
             self.params,
             1,
             jax.random.fold_in(self.key, seed),
-            explore=False,
+            explore=self.sample,
         )
         self.first = True
         self.history.reset()

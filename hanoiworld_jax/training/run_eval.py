@@ -168,7 +168,12 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
     _, state, _, _, _ = restored
     policy = EvalAgentPolicy(
-        agent, api.make_act_fn(agent), state.params, obs, jax.random.PRNGKey(eval_cfg.seed)
+        agent,
+        api.make_act_fn(agent),
+        state.params,
+        obs,
+        jax.random.PRNGKey(eval_cfg.seed),
+        sample=eval_cfg.sample,
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out_dir)
     env_factory, needs_frames = eval_env_factory(obs)
@@ -187,6 +192,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
             bundle_files(saved["encoder_bundle"]),
             params_to_numpy(state.params),
             tuple(int(k) for k in np.asarray(jax.random.PRNGKey(eval_cfg.seed))),
+            sample=eval_cfg.sample,
         )
         runner = ray_episode_runner(
             cfg,
