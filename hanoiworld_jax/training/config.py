@@ -115,8 +115,9 @@ RUN_PRESETS: dict[str, RunPreset] = {
     ),
 }
 # Twice quick's env steps at twice its train ratio (3750 updates against 875), quick's networks
-# and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]). About 40 min alone
-# on 2 cores, 60-70 min with two runs side by side.
+# and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]). Measured: 115 min
+# for highway-fast with one or two other runs on the 2 cores; alone not measured (about 40 min
+# by the 27 min of quick at --train-ratio 512, 3500 updates, plus the extra env steps and evals).
 RUN_PRESETS["long"] = dataclasses.replace(
     RUN_PRESETS["quick"], agent_size="long", env_steps=8000, train_ratio=256.0
 )
@@ -137,7 +138,7 @@ class TrainConfig:
     --action must name its action space)."""
     preset: Literal["debug", "quick", "long", "paper"] = "quick"
     """Budget and sizes: debug (seconds, tests), quick (<= 30 min on 2 CPU cores), long (quick's
-    networks, 8000 env steps, 3750 updates: about 40 min alone on 2 cores), paper."""
+    networks, 8000 env steps, 3750 updates), paper."""
     seed: int = 0
     """Root seed: network init, collection seeds (seed*1000 + ...), RNG keys."""
     encoder: Path | None = None
