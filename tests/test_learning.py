@@ -71,10 +71,13 @@ def test_hanoiworld_learns_the_contextual_bandit(tmp_path, monkeypatch):
     _learns("hanoiworld", "hanoiworld/bandit", tmp_path, monkeypatch)
 
 
+@pytest.mark.expensive
 def test_dreamerv3_learns_the_delayed_consequence(tmp_path, monkeypatch):
-    # The pixel agent costs about 0.25 s per debug update (its CNN): the longest test here.
+    # Not in CI (`pytest -m expensive`): the pixel agent's debug update costs about 0.25 s
+    # alone (its CNN), and this test took 521 s in a fresh-clone CI run (2 workers), which put
+    # .ci/run at 1649 s of its 1800.
     _learns("dreamerv3", "hanoiworld/delayed", tmp_path, monkeypatch)
 
 
-# dreamerv3 on the bandit is not in CI (another 1200-step pixel run); `python
-# experiments/known_answer.py --agents dreamerv3` runs it through the same configuration.
+# dreamerv3 on the bandit has no test (another 1200-step pixel run); `python
+# experiments/known_answer.py --agents dreamerv3` runs both tasks through the same configuration.

@@ -15,8 +15,9 @@ env steps) and 4.0 on the bandit (1200 env steps). dreamerv3 on the delayed task
 imagined final reward was about 0 under either action); with the action's own input layer
 (``WorldModelConfig.action_input = "separate"``) it returns 1.00 at 800 env steps (760
 updates, 772 s on the shared machine; at 500 env steps still -0.10) and -0.10 with the actor's
-learning rate at 1e-9. It costs about 0.25 s per debug update (its CNN): the bandit (1200 env
-steps) is left out of CI for it.
+learning rate at 1e-9. It costs about 0.25 s per debug update alone (its CNN); its test took
+521 s in a fresh-clone CI run, so it is marked ``expensive`` (``pytest -m expensive``), not in
+CI, and the bandit (1200 env steps) has no test for it.
 """
 
 from __future__ import annotations
