@@ -200,6 +200,25 @@ class Checkpointer:
                 )
         return state, record
 
+    def read_record(self, step: int) -> dict[str, Any]:
+        """The side record of checkpoint ``step`` alone (no state read, no checksum).
+
+        Raises:
+            CheckpointError: the record cannot be read.
+        """
+        self._manager.wait_until_finished()
+        try:
+            restored = self._manager.restore(
+                int(step), args=ocp.args.Composite(record=ocp.args.JsonRestore())
+            )
+        except Exception as err:  # orbax raises many types on damaged files
+            raise CheckpointError(
+                f"{self.step_directory(step)}'s record is unreadable: {error_line(err)}"
+            ) from err
+        record = dict(restored["record"] or {})
+        record.pop(INTEGRITY_KEY, None)
+        return record
+
     def restore_newest(
         self, target: Any, accept: Callable[[int, Any, dict[str, Any]], Any] | None = None
     ) -> tuple[int, Any, dict[str, Any], Any, list[tuple[int, str]]] | None:

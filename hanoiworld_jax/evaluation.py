@@ -109,6 +109,11 @@ class EvalConfig:
     """With --run-dir: draw the agent's actions from its policy (DreamerV3's own evaluation)
     instead of taking the mode (greedy, the default and what training's evaluations use);
     seeded per episode. Records go to <run-dir>/eval_sample_seed<S>."""
+    checkpoint: Literal["final", "selected"] = "final"
+    """With --run-dir: which agent: final (the newest checkpoint that restores) or selected
+    (the best evaluation during training, lowest collision rate then highest return on the
+    curve's seeds: <run-dir>/selected/). Records of selected go to
+    <run-dir>/eval_selected_seed<S>."""
     backend: Literal["local", "ray"] = "local"
     """Where the episodes run: local (one env in this process) or ray (spread over
     --ray-workers actors, the same records; needs pip install -e '.[ray]')."""
@@ -137,6 +142,10 @@ class EvalConfig:
             raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
         if self.sample and self.run_dir is None:
             raise ValueError("--sample is for a trained agent: give --run-dir")
+        if self.checkpoint not in ("final", "selected"):
+            raise ValueError(f"checkpoint must be 'final' or 'selected', got {self.checkpoint!r}")
+        if self.checkpoint != "final" and self.run_dir is None:
+            raise ValueError("--checkpoint is for a trained agent: give --run-dir")
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
         if self.backend != "ray" and self.ray_address is not None:
@@ -151,8 +160,9 @@ class EvalConfig:
         if self.out is not None:
             return Path(self.out)
         if self.run_dir is not None:
+            which = "selected_" if self.checkpoint == "selected" else ""
             mode = "sample_" if self.sample else ""
-            return Path(self.run_dir) / f"eval_{mode}seed{self.seed}"
+            return Path(self.run_dir) / f"eval_{which}{mode}seed{self.seed}"
         from hanoiworld_jax.envs import resolve_task
 
         task = resolve_task(self.task).safe_name  # gymnasium ids hold "/" and ":"
@@ -410,6 +420,7 @@ def run_evaluation(
         reward_mode=cfg.reward,
         action=cfg.action,
         action_choice="sample" if cfg.sample else "mode",
+        **({"checkpoint": cfg.checkpoint} if cfg.run_dir is not None else {}),
         first_seed=cfg.seed,
         wall_seconds=time.perf_counter() - start,
         env_steps=int(sum(r.length for r in records)),

@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
 
 from hanoiworld_jax.agents.config import AgentConfig, WorldModelConfig
+from hanoiworld_jax.checkpoint import Checkpointer
 from hanoiworld_jax.config_overrides import overrides_class
 from hanoiworld_jax.encoder import PRESETS, pretrain_encoder
 from hanoiworld_jax.envs import ACTION_NAMES
@@ -16,6 +18,7 @@ from hanoiworld_jax.evaluation import EvalConfig
 from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.replay import TransitionQueue
 from hanoiworld_jax.training import NonFiniteLossError, TrainConfig, curves, evaluate_run, train
+from hanoiworld_jax.training.selection import CurveSelection
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +87,7 @@ def test_train__debug_run_writes_the_whole_run_directory_and_refuses_to_overwrit
 
 def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     run_dir = tmp_path / "run"
-    curve = dict(eval_every=10, curve_episodes=1)
+    curve = dict(eval_every=10, curve_episodes=1, checkpoint_every=10)
     train(debug_config(run_dir, bundle, env_steps=40, **curve))
     first = json.loads((run_dir / "timings.json").read_text())
     capsys.readouterr()
@@ -117,11 +120,45 @@ def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     assert "## Learning curve" in report and "Learning bar on highway-fast" in report
     assert "## Reward head calibration" in report
     assert "One-step prediction of the next observation by the prior" in report
+    # The selected checkpoint: the best curve point (lowest collision rate, then return; the
+    # earlier on a tie), across the resume, holding the state of that update exactly.
+    best = max(evals, key=lambda r: (-r["collision_rate"], r["reward"], -r["updates"]))
+    selection = CurveSelection(run_dir, read_only=True)
+    try:
+        checkpoints = Checkpointer(run_dir / "checkpoints", read_only=True)
+        expected, _ = checkpoints.restore(_state_template(run_dir), best["updates"])
+        checkpoints.close()
+        state, point = selection.restore(expected)
+    finally:
+        selection.close()
+    assert point["updates"] == best["updates"] and point["env_steps"] == best["step"]
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(expected.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Evaluated on the final seeds beside the final checkpoint (unless it is the final one).
+    assert (run_dir / "eval_selected" / "summary.json").exists() == (best["updates"] != 20)
+    summary = evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=5, checkpoint="selected"))
+    assert summary["checkpoint"] == "selected"
+    assert (run_dir / "eval_selected_seed5" / "summary.json").exists()
     calibration = np.load(run_dir / "reward_calibration.npz")
     valid = calibration["pred_valid"]
     assert valid.any() and np.all(calibration["pred_other"][valid] >= 0.0)
     queue = TransitionQueue.load(run_dir / "replay.npz")
     np.testing.assert_array_equal(calibration["observed"], queue.read_stream(0)["reward"])
+
+
+def _state_template(run_dir):
+    """A freshly initialised train state of the run's agent (the structure to restore into)."""
+    import jax
+
+    from hanoiworld_jax.agents.registry import agent_module
+    from hanoiworld_jax.training.agent import build_agent
+    from hanoiworld_jax.training.observation import setup_observation
+    from hanoiworld_jax.training.run_eval import train_config_from_json
+
+    saved = json.loads((run_dir / "config.json").read_text())
+    cfg = train_config_from_json(saved["train"])
+    agent = build_agent(cfg, setup_observation(cfg, saved["encoder_bundle"]))
+    return agent_module(agent).init_state(agent, jax.random.PRNGKey(0))
 
 
 def test_train__ctrl_c_saves_a_checkpoint_first(tmp_path, bundle, monkeypatch):
@@ -197,6 +234,11 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
         tmp_path / "s2" / "episodes.jsonl"
     ).read_text()
     assert EvalConfig(run_dir=run_dir, sample=True).out_dir == run_dir / "eval_sample_seed0"
+    # No evaluation during training (debug: eval_every 0), so nothing was selected: named.
+    with pytest.raises(FileNotFoundError, match="--checkpoint final"):
+        evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, checkpoint="selected"))
+    with pytest.raises(ValueError, match="give --run-dir"):
+        EvalConfig(checkpoint="selected")
 
 
 def test_train__dreamerv3_debug_run_replays_frames(tmp_path):

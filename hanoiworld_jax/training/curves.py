@@ -127,6 +127,9 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
         names = action_names(num_actions, cfg.task)
         record.update(_fractions(counting["policy"].counts, names, "action/"))
     run.logger.write(counters.env_steps, record, kind="eval")
+    if getattr(run, "selection", None) is not None:
+        # Saved before the next train step donates the state's buffers.
+        run.selection.offer(run.state, {**record, "env_steps": counters.env_steps})
     seconds = time.perf_counter() - t0
     run.timings["eval"] = run.timings.get("eval", 0.0) + seconds
     try:
@@ -267,6 +270,21 @@ def _final_evaluation(run_dir: Path, *, default_step: int) -> dict[str, Any] | N
     return {"summary": summary, "step": step}
 
 
+def _selected_evaluation(run_dir: Path) -> dict[str, Any] | None:
+    """The selected checkpoint's final evaluation (``eval_selected/summary.json``) and the env
+    step of its curve point; None without one."""
+    import json
+
+    from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR
+
+    try:
+        summary = json.loads((run_dir / SELECTED_EVAL_DIR / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    step = summary.get("selected_env_steps")
+    return None if step is None else {"summary": summary, "step": int(step)}
+
+
 def plot_learning_curve(run_dir: str | Path) -> Path | None:
     """``learning_curve.png``: held-out greedy return (paper and env reward) and collision rate
     against env steps, with the task's scripted floors as horizontal lines and the learning
@@ -295,6 +313,7 @@ def plot_learning_curve(run_dir: str | Path) -> Path | None:
     xs = [r["step"] for r in records]
     bar = floor_bar(task)
     final = _final_evaluation(run_dir, default_step=xs[-1])
+    selected = _selected_evaluation(run_dir)
     for ax, key in zip(axes.flat, panels, strict=True):
         ys = [r.get(key) for r in records]
         ax.plot(xs, ys, "o-", lw=1.6, color="C0", label="agent (greedy)")
@@ -303,6 +322,13 @@ def plot_learning_curve(run_dir: str | Path) -> Path | None:
             ax.errorbar(
                 final["step"], stat["mean"], yerr=stat["std"] / max(n, 1) ** 0.5, fmt="*",
                 ms=11, color="C0", mec="k", capsize=3, label=f"final ({n} episodes, ± s.e.)",
+            )  # fmt: skip
+        if selected is not None and selected["summary"].get(key) is not None:
+            stat, n = selected["summary"][key], selected["summary"]["episodes"]
+            ax.errorbar(
+                selected["step"], stat["mean"], yerr=stat["std"] / max(n, 1) ** 0.5, fmt="D",
+                ms=8, color="C3", mec="k", capsize=3,
+                label=f"selected, update {selected['summary']['selected_update']} ({n} ep.)",
             )  # fmt: skip
         floors = _floors(task, key)
         for i, (name, (reward, cr)) in enumerate(sorted(floors.items())):
@@ -319,7 +345,8 @@ def plot_learning_curve(run_dir: str | Path) -> Path | None:
     n = records[-1].get("updates")
     title = f"held-out greedy evaluation during training ({task}; last curve point: update "
     title += f"{int(n) if n is not None else '?'}"
-    title += "; star: the final evaluation)" if final is not None else ")"
+    title += "; star: the final evaluation" if final is not None else ""
+    title += "; diamond: the selected checkpoint's)" if selected is not None else ")"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path = run_dir / "learning_curve.png"

@@ -59,6 +59,7 @@ from hanoiworld_jax.training.curves import (
 )
 from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.run_eval import evaluate_agent
+from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR, CurveSelection
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,9 @@ class Run:
     lock: RunLock | None = None
     """This process's lock on the run directory (held until :func:`train` returns)."""
     bar: Any = None
+    selection: Any = None
+    """The run's :class:`~hanoiworld_jax.training.selection.CurveSelection` (None when it makes
+    no evaluation during training)."""
     timings: dict[str, float] = dataclasses.field(
         default_factory=lambda: {
             "collect": 0.0,
@@ -248,6 +252,7 @@ class Run:
             lambda: self.bar is not None and self.bar.close(),
             self.collector.close if collector else (lambda: None),
             self.checkpointer.close,
+            lambda: self.selection is not None and self.selection.close(),
             lambda: self.logger.write(
                 self.counters.updates,
                 {f"seconds/{k}": v for k, v in self.timings.items()},
@@ -568,6 +573,7 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         checkpointer=checkpointer,
         logger=MetricsLogger(run_dir),
         bar=bar,
+        selection=CurveSelection(run_dir) if sched.eval_every else None,
     )
 
 
@@ -725,6 +731,42 @@ def update_phase(run: Run) -> None:
         )
 
 
+def evaluate_selected(run: Run) -> dict[str, Any] | None:
+    """The final evaluation of the selected checkpoint (the best curve point), on the final
+    evaluation's seeds, into ``eval_selected/``; None when the run made no evaluation during
+    training or the selected checkpoint is the final one (``eval/`` is its evaluation).
+    The summary gains ``selected_update`` and ``selected_env_steps``."""
+    if not run.sched.eval_every:
+        return None
+    selection = CurveSelection(run.run_dir, read_only=True)
+    try:
+        if selection.update is None or selection.update == run.counters.updates:
+            return None
+        state, point = selection.restore(run.state)
+    finally:
+        selection.close()
+    t0 = time.perf_counter()
+    summary = evaluate_agent(
+        run.cfg,
+        run.agent,
+        run.act_fn,
+        state.params,
+        run.obs,
+        run.key_eval,
+        out=run.run_dir / SELECTED_EVAL_DIR,
+        video_episodes=0,
+        collection=run.collector,
+        params_version=int(point["updates"]),
+    )
+    run.timings["eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
+    summary["selected_update"] = int(point["updates"])
+    summary["selected_env_steps"] = point.get("env_steps")
+    from hanoiworld_jax.logging import write_json_atomic
+
+    write_json_atomic(run.run_dir / SELECTED_EVAL_DIR / "summary.json", summary)
+    return summary
+
+
 def _storage_failure(run: Run, err: OSError) -> RunWriteError | None:
     """A write error outside the saves (metrics, TensorBoard, report) as a clean stop."""
     if err.errno not in STORAGE_ERRNOS:
@@ -811,10 +853,11 @@ def _train_opened(run: Run) -> dict[str, Any]:
             collection=run.collector,
             params_version=run.counters.updates,
         )
+        selected = evaluate_selected(run)
         write_json_atomic(
             run.run_dir / "timings.json", {**run.timings, **dataclasses.asdict(run.counters)}
         )
-        write_run_report(run.run_dir, summary)
+        write_run_report(run.run_dir, summary, selected)
     except OSError as err:
         failure = _storage_failure(run, err)
         if failure is None:

@@ -26,6 +26,7 @@ from typing import Any
 from hanoiworld_jax.evaluation import markdown_table
 from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.report import plot_metric_grid, plot_returns
+from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR
 
 WORLD_MODEL_CURVES = {
     "loss/continuation": "continue loss",
@@ -162,8 +163,16 @@ def calibration_lines(run_dir: Path) -> list[str]:
     ]
 
 
-def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
-    """Writes the figures and ``report.md``; returns the report path."""
+def write_run_report(
+    run_dir: str | Path, summary: dict[str, Any], selected: dict[str, Any] | None = None
+) -> Path:
+    """Writes the figures and ``report.md``; returns the report path.
+
+    Args:
+        summary: the final checkpoint's evaluation.
+        selected: the selected checkpoint's (the best curve point's) on the same seeds, a
+            second row of the table; None when there is none or it is the final one.
+    """
     run_dir = Path(run_dir)
     metrics_path = run_dir / "metrics.jsonl"
     train = read_metrics(metrics_path, kind="train") if metrics_path.exists() else []
@@ -215,7 +224,31 @@ def write_run_report(run_dir: str | Path, summary: dict[str, Any]) -> Path:
         f"..{summary['first_seed'] + summary['episodes'] - 1}, greedy policy, reward mode "
         f"`{summary['reward_mode']}` (both returns shown).",
         "",
-        markdown_table([(summary["task"], summary["policy"], summary)]),
+        markdown_table(
+            [(summary["task"], summary["policy"], summary)]
+            + (
+                [
+                    (
+                        summary["task"],
+                        f"{summary['policy']} (selected: update {selected['selected_update']})",
+                        selected,
+                    )
+                ]
+                if selected is not None
+                else []
+            )
+        ),
+        *(
+            [
+                f"Selected: the checkpoint of the best evaluation during training (lowest "
+                f"collision rate, then highest return, on the curve's seeds), update "
+                f"{selected['selected_update']}, evaluated on the same seeds as the final one "
+                f"(`{SELECTED_EVAL_DIR}/`).",
+                "",
+            ]
+            if selected is not None
+            else []
+        ),
         "Figures: " + ", ".join(f"`{f}`" for f in figures) + ".",
         "Video: " + (", ".join(f"`eval/{v.name}`" for v in videos) if videos else "none") + ".",
         "",

@@ -128,12 +128,54 @@ def train_config_from_json(saved: dict[str, Any]) -> TrainConfig:
     return TrainConfig(**values)
 
 
+def _restore_final(run_dir: Path, template: Any, keep: int) -> Any:
+    """The state of the run's newest checkpoint that restores (each damaged newer one is a
+    warning). A reader takes no lock and changes nothing: it may run beside a live `train`."""
+    from hanoiworld_jax.checkpoint import Checkpointer
+
+    if not (run_dir / "checkpoints").is_dir():
+        raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
+    checkpointer = Checkpointer(run_dir / "checkpoints", keep=keep, read_only=True)
+    try:
+        restored = checkpointer.restore_newest(template)
+    finally:
+        checkpointer.close()
+    if restored is None:
+        raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
+    return restored[1]
+
+
+def _restore_selected(run_dir: Path, template: Any) -> Any:
+    """The state of the run's selected checkpoint (the best evaluation during training)."""
+    from hanoiworld_jax.training.selection import SELECTED_DIR, CurveSelection
+
+    if not (run_dir / SELECTED_DIR).is_dir():
+        raise FileNotFoundError(
+            f"{run_dir / SELECTED_DIR} does not exist: the run made no evaluation during "
+            "training (eval_every 0) or predates checkpoint selection; evaluate its final "
+            "checkpoint instead (--checkpoint final)"
+        )
+    selection = CurveSelection(run_dir, read_only=True)
+    try:
+        state, point = selection.restore(template)
+    finally:
+        selection.close()
+    log.info(
+        "evaluating the selected checkpoint: update %s, env step %s (curve return %s, "
+        "collision rate %s)",
+        point.get("updates"),
+        point.get("env_steps"),
+        point.get("reward"),
+        point.get("collision_rate"),
+    )
+    return state
+
+
 def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     """``hanoiworld evaluate --run-dir DIR``: the trained agent of a run on the given seeds."""
     import jax
 
     from hanoiworld_jax.agents.registry import agent_module
-    from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.evaluation import run_evaluation
 
     run_dir = Path(eval_cfg.run_dir)
@@ -153,20 +195,10 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     agent = build_agent(train_cfg, obs)
     api = agent_module(agent)
     state = api.init_state(agent, jax.random.PRNGKey(0))
-    if not (run_dir / "checkpoints").is_dir():
-        raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
-    # A reader takes no lock and changes nothing: it may run beside a live `train`, and it
-    # evaluates the newest checkpoint that restores (each damaged newer one is a warning).
-    checkpointer = Checkpointer(
-        run_dir / "checkpoints", keep=train_cfg.keep_checkpoints, read_only=True
-    )
-    try:
-        restored = checkpointer.restore_newest(state)
-    finally:
-        checkpointer.close()
-    if restored is None:
-        raise FileNotFoundError(f"{run_dir / 'checkpoints'} holds no checkpoint to evaluate")
-    _, state, _, _, _ = restored
+    if eval_cfg.checkpoint == "selected":
+        state = _restore_selected(run_dir, state)
+    else:
+        state = _restore_final(run_dir, state, train_cfg.keep_checkpoints)
     policy = EvalAgentPolicy(
         agent,
         api.make_act_fn(agent),
