@@ -118,8 +118,10 @@ RUN_PRESETS: dict[str, RunPreset] = {
 # and encoder stage, world model at lr 3e-4 (agents.config PRESETS["long"]). Measured: 115 min
 # for highway-fast with one or two other runs on the 2 cores; alone not measured (about 40 min
 # by the 27 min of quick at --train-ratio 512, 3500 updates, plus the extra env steps and evals).
+# 10 curve episodes, not 5: the curve selects the checkpoint (training.selection), and 5
+# episodes tell a collision rate of 0 from 0.2 only.
 RUN_PRESETS["long"] = dataclasses.replace(
-    RUN_PRESETS["quick"], agent_size="long", env_steps=8000, train_ratio=256.0
+    RUN_PRESETS["quick"], agent_size="long", env_steps=8000, train_ratio=256.0, curve_episodes=10
 )
 
 
