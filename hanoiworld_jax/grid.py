@@ -374,19 +374,42 @@ METRICS = {
 """Per-episode values the tables report."""
 
 
+SELECTED = " (selected)"
+"""Suffix of an agent's row of its selected checkpoints (the best curve point of each run,
+:mod:`hanoiworld_jax.training.selection`), evaluated on the same seeds as the final ones."""
+
+
+def _episodes_file(run_dir: Path, selected: bool) -> Path | None:
+    """A finished run's final evaluation records, or its selected checkpoint's: those of
+    ``eval_selected/``, or of ``eval/`` when the selected checkpoint is the final one (the
+    run then has ``selected/`` and no ``eval_selected/``); None when there are none."""
+    from hanoiworld_jax.training.selection import SELECTED_DIR, SELECTED_EVAL_DIR
+
+    final = run_dir / "eval" / "episodes.jsonl"
+    if not final.exists():
+        return None
+    if not selected:
+        return final
+    chosen = run_dir / SELECTED_EVAL_DIR / "episodes.jsonl"
+    if chosen.exists():
+        return chosen
+    return final if (run_dir / SELECTED_DIR).is_dir() else None
+
+
 def collect_results(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -> dict[str, Any]:
     """Pooled and per-seed statistics of every finished (agent, task).
 
     Returns ``{agent: {task: {"seeds": [...], "episodes": n, metric: {"mean", "std", "n",
-    "per_seed": [...]}}}}``; cells with no finished run are absent.
+    "per_seed": [...]}}}}``, and under ``agent + SELECTED`` the same of the runs' selected
+    checkpoints; cells with no finished run are absent.
     """
     results: dict[str, Any] = {}
-    for agent in agents:
+    for agent, selected in ((a, s) for a in agents for s in (False, True)):
         for task in budget.tasks:
             per_seed: dict[int, list[dict[str, Any]]] = {}
             for seed in budget.seeds:
-                path = RunSpec(agent, task, seed).run_dir(out) / "eval" / "episodes.jsonl"
-                if path.exists():
+                path = _episodes_file(RunSpec(agent, task, seed).run_dir(out), selected)
+                if path is not None:
                     per_seed[seed] = _read_jsonl(path)
             if not per_seed:
                 continue
@@ -402,7 +425,7 @@ def collect_results(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -
                         float(np.mean([get(e) for e in per_seed[s]])) for s in sorted(per_seed)
                     ],
                 }
-            results.setdefault(agent, {})[task] = cell
+            results.setdefault(agent + SELECTED if selected else agent, {})[task] = cell
     return results
 
 
@@ -447,7 +470,7 @@ def markdown_tables(
         ("success_rate", "Success rate", 2),
     ):
         rows = [f"**{title}** (mean ± std over all evaluation episodes of all seeds)", "", header]
-        for agent in agents:
+        for agent in [n for a in agents for n in (a, a + SELECTED) if n == a or n in results]:
             cells = [
                 _cell(results.get(agent, {}).get(t, {}).get(metric), digits) for t in budget.tasks
             ]
@@ -468,7 +491,35 @@ def markdown_tables(
                     cells.append(f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}" if value else "–")
                 rows.append(f"| *published: {agent}* | " + " | ".join(cells) + " |")
         sections.append("\n".join(rows))
+    sections.append(bar_table(results, budget, agents))
     return "\n\n".join(sections) + "\n"
+
+
+def bar_table(results: dict[str, Any], budget: Budget, agents: Sequence[str] = AGENTS) -> str:
+    """Whether each agent's pooled evaluation meets the learning bar of each task (collision
+    rate <= 0.05 and paper reward >= 0.95 x the best scripted floor's), as Markdown."""
+    from hanoiworld_jax.floors import floor_bar
+
+    header = "| agent | " + " | ".join(budget.tasks) + " |\n|---|" + "---|" * len(budget.tasks)
+    rows = [
+        "**Learning bar** (pooled over the seeds listed: collision rate <= 0.05 and paper "
+        "reward >= 0.95 x the best scripted floor's)",
+        "",
+        header,
+    ]
+    for agent in [n for a in agents for n in (a, a + SELECTED) if n in results]:
+        cells = []
+        for task in budget.tasks:
+            cell, bar = results[agent].get(task), floor_bar(task)
+            if cell is None or bar is None:
+                cells.append("–")
+                continue
+            cr, reward = cell["collision_rate"]["mean"], cell["reward_paper"]["mean"]
+            verdict = "**met**" if bar.met(cr, reward) else "not met"
+            seeds = "/".join(str(s) for s in cell["seeds"])
+            cells.append(f"{verdict} (seeds {seeds}; bar {bar.reward_paper:.2f})")
+        rows.append(f"| {agent} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
 
 
 def learning_curves(

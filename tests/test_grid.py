@@ -148,3 +148,31 @@ def _hold_lock(run_dir, ready, stop):
     with RunLock(run_dir):
         ready.set()
         stop.wait(60)
+
+
+def test_collect_results__selected_checkpoints_have_their_own_rows_and_bar(tmp_path):
+    grid.run_grid(BUDGET, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    runs = [grid.RunSpec("hanoiworld", "highway-fast", s).run_dir(tmp_path) for s in (0, 1)]
+    good = [{"crashed": False, "reward_paper": 90.0, "mean_speed": 20.0, "success": True}] * 2
+    (runs[0] / "eval_selected").mkdir()
+    (runs[0] / "eval_selected" / "episodes.jsonl").write_text(
+        "\n".join(map(json.dumps, good)) + "\n"
+    )
+    for run_dir in runs:
+        (run_dir / "selected").mkdir()
+    # Seed 1's selected checkpoint is its final one (no eval_selected/): eval/'s records count.
+    cell = grid.collect_results(BUDGET, tmp_path)["hanoiworld (selected)"]["highway-fast"]
+    assert cell["reward_paper"]["per_seed"] == [90.0, 10.5]
+    results = grid.collect_results(BUDGET, tmp_path)
+    assert "merge-fast" not in results["hanoiworld (selected)"]  # no run there has selected/
+    table = grid.markdown_tables(results, BUDGET)
+    assert "| hanoiworld (selected) | 0.000 ± 0.000 (seeds 0.000 / 0.000) | – |" in table
+    bar_rows = table.split("**Learning bar**")[1]
+    assert "| hanoiworld (selected) | not met (seeds 0/1; bar 81.84) | – |" in bar_rows
+    (runs[1] / "eval_selected").mkdir()
+    (runs[1] / "eval_selected" / "episodes.jsonl").write_text(
+        "\n".join(map(json.dumps, good)) + "\n"
+    )
+    table = grid.markdown_tables(grid.collect_results(BUDGET, tmp_path), BUDGET)
+    assert "| hanoiworld (selected) | **met** (seeds 0/1; bar 81.84) | – |" in table
+    assert "| dreamerv3 | not met (seeds 0/1; bar 81.84) | not met" in table
