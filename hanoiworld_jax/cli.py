@@ -109,14 +109,33 @@ def train(cfg: Any) -> int:
     return 0
 
 
+def imagine(cfg: Any) -> int:
+    """Runs ``hanoiworld imagine`` and prints the horizon errors and where the videos are."""
+    from hanoiworld_jax.training.imagine import run_imagine
+
+    summary = run_imagine(cfg)
+    print(
+        f"{summary['agent']} on {summary['task']}, {summary['restarts']} restarts "
+        f"({summary['decoder']}):"
+    )
+    print("| k | frame MSE | nothing moves | abs reward error | restarts |\n|---|---|---|---|---|")
+    for k, count in enumerate(summary["counts"]):
+        print(f"| {k} | {summary['frame_mse'][k]:.4f} | {summary['still_mse'][k]:.4f} | "
+              f"{summary['reward_abs'][k]:.3f} | {count} |")  # fmt: skip
+    print(f"videos and imagination_error.png written to {cfg.out_dir}")
+    return 0
+
+
 def _commands() -> dict[str, tuple[type, Callable[[Any], int]]]:
     """Subcommand name -> (config dataclass, runner)."""
     from hanoiworld_jax.encoder.config import PretrainConfig
     from hanoiworld_jax.training import TrainConfig
+    from hanoiworld_jax.training.imagine import ImagineConfig
 
     return {
         "train": (TrainConfig, train),
         "evaluate": (EvalConfig, evaluate),
+        "imagine": (ImagineConfig, imagine),
         "pretrain-encoder": (PretrainConfig, pretrain),
         "convert-vjepa2": (ConvertConfig, convert),
     }

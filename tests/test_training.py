@@ -234,11 +234,39 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
         tmp_path / "s2" / "episodes.jsonl"
     ).read_text()
     assert EvalConfig(run_dir=run_dir, sample=True).out_dir == run_dir / "eval_sample_seed0"
+    _imagine_writes_videos_and_never_touches_the_world_model(run_dir, tmp_path)
     # No evaluation during training (debug: eval_every 0), so nothing was selected: named.
     with pytest.raises(FileNotFoundError, match="--checkpoint final"):
         evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, checkpoint="selected"))
     with pytest.raises(ValueError, match="give --run-dir"):
         EvalConfig(checkpoint="selected")
+
+
+def _imagine_writes_videos_and_never_touches_the_world_model(run_dir, tmp_path):
+    """`hanoiworld imagine` on a HanoiWorld debug run: its probe decoder learns, the agent's
+    parameters stay exactly what the checkpoint holds, and the videos and figure are written."""
+    from hanoiworld_jax.envs import make_task_env
+    from hanoiworld_jax.training.imagine import ImagineConfig, fit_probe_decoder, run_imagine
+    from hanoiworld_jax.training.run_eval import load_trained_agent
+
+    cfg = ImagineConfig(
+        run_dir=run_dir, episodes=1, horizon=3, max_steps=8, probe_episodes=1, probe_steps=20,
+        probe_depth=2, out=tmp_path / "imagine",
+    )  # fmt: skip
+    trained = load_trained_agent(run_dir)
+    before = jax.tree.map(np.array, trained.state.params)
+    env = make_task_env("highway-fast")
+    probe, losses, frames = fit_probe_decoder(trained, env, cfg, jax.random.PRNGKey(0))
+    env.close()
+    assert frames == 8 and losses[-1] < losses[0]  # the probe trained ...
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(trained.state.params), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))  # ... and the agent did not change
+    summary = run_imagine(cfg)
+    assert summary["agent"] == "hanoiworld" and summary["restarts"] == 3  # t0 = 0, 3, 6
+    assert summary["counts"] == [3, 3, 2, 2] and summary["probe_loss"][1] < summary["probe_loss"][0]
+    assert np.isfinite(summary["frame_mse"]).all() and summary["still_mse"][0] == 0.0
+    for name in ("episode_000.mp4", "imagination_error.png", "imagine_summary.json"):
+        assert (tmp_path / "imagine" / name).stat().st_size > 0, name
 
 
 def test_train__dreamerv3_debug_run_replays_frames(tmp_path):
@@ -260,6 +288,13 @@ def test_train__dreamerv3_debug_run_replays_frames(tmp_path):
     assert summary["policy"] == "dreamerv3"
     records = read_metrics(run_dir / "metrics.jsonl", kind="train")
     assert len(records) == 10 and records[-1]["loss/decoder"] is not None
+    # `hanoiworld imagine` decodes with the agent's own decoder (no probe).
+    from hanoiworld_jax.training.imagine import ImagineConfig, run_imagine
+
+    imagined = run_imagine(ImagineConfig(run_dir=run_dir, episodes=1, horizon=4, max_steps=6))
+    assert imagined["decoder"] == "the agent's own decoder" and imagined["probe_loss"] is None
+    assert imagined["counts"] == [2, 2, 1, 1, 1]  # restarts at t0 = 0 and 4 of 6 steps
+    assert (run_dir / "imagine" / "episode_000.mp4").exists()
 
 
 def test_train_config__encoder_is_only_for_hanoiworld(tmp_path):

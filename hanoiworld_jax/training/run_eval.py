@@ -171,6 +171,47 @@ def _restore_selected(run_dir: Path, template: Any) -> Any:
     return state
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainedAgent:
+    """A run's trained agent, rebuilt from its directory (:func:`load_trained_agent`)."""
+
+    train_cfg: TrainConfig
+    saved: dict[str, Any]
+    """The run's ``config.json``."""
+    obs: Observation
+    agent: Any
+    state: Any
+    """The restored train state (``state.params`` are the agent's parameters)."""
+
+
+def load_trained_agent(run_dir: str | Path, checkpoint: str = "final") -> TrainedAgent:
+    """The agent of a run directory: its config, observation pipeline, networks and the state
+    of its ``final`` (newest restorable) or ``selected`` checkpoint. Reads only.
+
+    Raises:
+        FileNotFoundError: not a run directory, or no such checkpoint (the message names the
+            fix).
+    """
+    import jax
+
+    from hanoiworld_jax.agents.registry import agent_module
+
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    saved = json.loads(config_path.read_text())
+    train_cfg = train_config_from_json(saved["train"])
+    obs = setup_observation(train_cfg, saved["encoder_bundle"])
+    agent = build_agent(train_cfg, obs)
+    state = agent_module(agent).init_state(agent, jax.random.PRNGKey(0))
+    if checkpoint == "selected":
+        state = _restore_selected(run_dir, state)
+    else:
+        state = _restore_final(run_dir, state, train_cfg.keep_checkpoints)
+    return TrainedAgent(train_cfg, saved, obs, agent, state)
+
+
 def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     """``hanoiworld evaluate --run-dir DIR``: the trained agent of a run on the given seeds."""
     import jax
@@ -179,11 +220,10 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     from hanoiworld_jax.evaluation import run_evaluation
 
     run_dir = Path(eval_cfg.run_dir)
-    config_path = run_dir / "config.json"
-    if not config_path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    saved = json.loads(config_path.read_text())
-    train_cfg = train_config_from_json(saved["train"])
+    trained = load_trained_agent(run_dir, eval_cfg.checkpoint)
+    train_cfg, saved, obs, agent = trained.train_cfg, trained.saved, trained.obs, trained.agent
+    state = trained.state
+    api = agent_module(agent)
     eval_cfg = dataclasses.replace(
         eval_cfg,
         task=train_cfg.task if eval_cfg.task is None else eval_cfg.task,
@@ -191,14 +231,6 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     )
     if eval_cfg.task != train_cfg.task:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
-    obs = setup_observation(train_cfg, saved["encoder_bundle"])
-    agent = build_agent(train_cfg, obs)
-    api = agent_module(agent)
-    state = api.init_state(agent, jax.random.PRNGKey(0))
-    if eval_cfg.checkpoint == "selected":
-        state = _restore_selected(run_dir, state)
-    else:
-        state = _restore_final(run_dir, state, train_cfg.keep_checkpoints)
     policy = EvalAgentPolicy(
         agent,
         api.make_act_fn(agent),
