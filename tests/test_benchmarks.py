@@ -220,3 +220,109 @@ def test_record__derives_throughput_and_peak_fraction():
 def test_benchmarks__are_never_collected_by_pytest():
     names = [p.name for p in (ROOT / "benchmarks").glob("*.py")]
     assert names and not [n for n in names if n.startswith("test_") or n.endswith("_test.py")]
+
+
+def _curve(*points):
+    """Curve records from (collision rate, paper reward) pairs, one every 10 updates."""
+    return [
+        {"updates": 10.0 * (i + 1), "step": 100 * (i + 1), "wall_s": 7.0 * (i + 1),
+         "collision_rate": cr, "reward_paper": reward}
+        for i, (cr, reward) in enumerate(points)
+    ]  # fmt: skip
+
+
+def test_time_to_floor__needs_the_next_evaluation_to_meet_the_bar_too():
+    from benchmarks.bench_time_to_floor import time_to_floor
+    from hanoiworld_jax.floors import FloorBar
+
+    bar = FloorBar("t", "p", reward_paper=80.0)  # collision rate <= 0.05, reward >= 80
+    ok, crash, low = (0.0, 90.0), (0.2, 90.0), (0.0, 70.0)
+    # Met twice in a row: the first of the two (update 20), not the second.
+    held = time_to_floor(_curve(crash, ok, ok, low), bar)
+    assert held["reached"] and held["update_to_floor"] == 20
+    assert held["env_steps_to_floor"] == 200 and held["wall_s_to_floor"] == 14.0
+    assert held["evaluations"] == 4 and held["evaluations_met"] == 2
+    # Met once then lost (twice), then held: the held pair's first point, not the first met.
+    later = time_to_floor(_curve(ok, crash, ok, low, ok, ok), bar)
+    assert later["update_to_floor"] == 50 and later["first_met_update"] == 10
+    # Met once then lost: not reached.
+    lost = time_to_floor(_curve(low, ok, crash, low), bar)
+    assert not lost["reached"] and lost["first_met_update"] == 20
+    assert lost["wall_s_to_floor"] is None and lost["env_steps_to_floor"] is None
+    # Met at the last evaluation only: nothing confirms it, not reached.
+    last = time_to_floor(_curve(crash, low, ok), bar)
+    assert not last["reached"] and last["update_to_floor"] is None
+    assert last["final_collision_gap"] == 0.0 and last["final_reward_gap"] == 0.0
+    # Unordered input is put in update order first.
+    assert time_to_floor(_curve(crash, ok, ok, low)[::-1], bar)["update_to_floor"] == 20
+
+
+def test_time_to_floor__never_met_reports_how_far():
+    from benchmarks.bench_time_to_floor import time_to_floor
+    from hanoiworld_jax.floors import FloorBar
+
+    bar = FloorBar("t", "p", reward_paper=80.0)
+    out = time_to_floor(_curve((0.6, 50.0), (0.2, 75.0), (0.4, 85.0), (None, 99.0)), bar)
+    assert not out["reached"] and out["evaluations_met"] == 0 and out["first_met_update"] is None
+    assert out["wall_s_to_floor"] is None and out["update_to_floor"] is None
+    # Last point: no collision rate recorded (never meets), paper reward above the bar.
+    assert out["final_update"] == 40 and out["final_collision_gap"] is None
+    assert out["final_reward_gap"] == 0.0
+    # Closest to the bar: the lowest collision rate (update 20), 0.15 above it, 5 below in reward.
+    assert out["best_update"] == 20 and out["best_wall_s"] == 14.0
+    assert out["best_collision_gap"] == pytest.approx(0.15)
+    assert out["best_reward_gap"] == pytest.approx(5.0)
+    empty = time_to_floor([], bar)
+    assert not empty["reached"] and empty["evaluations"] == 0 and empty["final_update"] is None
+
+
+def test_bench_time_to_floor__summarize_splits_the_wall_time(tmp_path):
+    from benchmarks import bench_time_to_floor as bench
+    from hanoiworld_jax.floors import floor_bar
+
+    bar = floor_bar("highway-fast")
+    out = tmp_path / "highway-fast_seed0"
+    run_dir = out / bench.RUN_DIR
+    (run_dir / "eval").mkdir(parents=True)
+    start = 1000.0
+    state = {"train_start": start, "train_end": start + 100.0, "encoder_s": 30.0,
+             "encoder_source": "trained", "bundle": "b", "config": {}}  # fmt: skip
+    (out / bench.STATE_FILE).write_text(json.dumps(state))
+
+    def seconds(collect, train, ev):
+        return {"seconds/collect": collect, "seconds/train": train, "seconds/sample": 1.0,
+                "seconds/checkpoint": 0.5, "seconds/eval": ev}  # fmt: skip
+
+    good = {"collision_rate": 0.0, "reward_paper": bar.reward_paper + 1.0}
+    records = [
+        {"kind": "train", "step": 1, "time": start + 5.0},
+        {"kind": "eval", "step": 300, "time": start + 40.0, "updates": 10.0,
+         "collision_rate": 0.2, "reward_paper": 10.0, **seconds(10.0, 20.0, 2.0)},
+        {"kind": "eval", "step": 400, "time": start + 60.0, "updates": 20.0,
+         **good, **seconds(15.0, 30.0, 4.0)},
+        {"kind": "eval", "step": 500, "time": start + 80.0, "updates": 30.0,
+         **good, **seconds(20.0, 40.0, 6.0)},
+        {"kind": "timing", "step": 30, "time": start + 85.0, **seconds(21.0, 41.0, 6.0)},
+    ]  # fmt: skip
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (run_dir / "timings.json").write_text(json.dumps({"env_steps": 500, "updates": 30}))
+    summary = {"episodes": 50, "collision_rate": {"mean": 0.02, "std": 0.1},
+               "reward_paper": {"mean": 85.0, "std": 3.0}}  # fmt: skip
+    (run_dir / "eval" / "summary.json").write_text(json.dumps(summary))
+
+    line = bench.summarize(out, bar)
+    assert line["update_to_floor"] == 20 and line["env_steps_to_floor"] == 400
+    assert line["wall_s_to_floor"] == pytest.approx(30.0 + 60.0)  # encoder + train until then
+    assert line["wall_s_to_floor_without_eval"] == pytest.approx(86.0)
+    at = line["at_floor"]
+    assert (at["encoder_s"], at["collect_s"], at["train_s"], at["eval_s"]) == (30, 15, 30, 4)
+    assert at["idle_s"] == pytest.approx(90.0 - 30 - 15 - 30 - 1.0 - 0.5 - 4)
+    assert line["wall_s"] == pytest.approx(130.0) and line["final_eval_s"] == pytest.approx(15.0)
+    parts = ("encoder", "collect", "train", "sample", "checkpoint", "eval", "final_eval", "idle")
+    assert sum(line[f"{p}_s"] for p in parts) == pytest.approx(line["wall_s"])
+    assert line["final_eval_reward_paper"] == 85.0 and line["final_eval_episodes"] == 50
+    assert line["bar"] == {
+        "policy": "slower",
+        "collision_rate": 0.05,
+        "reward_paper": bar.reward_paper,
+    }

@@ -3,8 +3,11 @@
 - :func:`evaluate_during_training`: every ``eval_every`` updates, the greedy policy on
   ``curve_episodes`` fixed held-out seeds (``curve_seed``, the same every time, so points
   differ by the policy only); one ``kind: "eval"`` record in ``metrics.jsonl`` (and
-  TensorBoard ``eval/*``) with the mean returns, collision rate, speed and the fraction of each
-  action, and ``learning_curve.png`` redrawn at once (watch it while the run trains).
+  TensorBoard ``eval/*``) with the mean returns, collision rate, speed, the fraction of each
+  action and the run's cumulative seconds per phase so far (``seconds/collect``,
+  ``seconds/train``, ``seconds/sample``, ``seconds/checkpoint``, ``seconds/eval``, this
+  evaluation included; the record's ``time`` is the wall clock), and ``learning_curve.png``
+  redrawn at once (watch it while the run trains).
 - :class:`ActionCounter`: counts the actions the collection policy takes (warm-up and
   exploring), one ``kind: "actions"`` record per collect phase: the stacked histogram of
   actions over training (``actions.png``).
@@ -126,6 +129,10 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
     if run.agent.action_spec.discrete:
         names = action_names(num_actions, cfg.task)
         record.update(_fractions(counting["policy"].counts, names, "action/"))
+    # The run's cumulative seconds per phase at this point (timings.json's keys, this
+    # evaluation included): with the record's wall-clock "time", where the time went by then.
+    record.update({f"seconds/{k}": v for k, v in run.timings.items()})
+    record["seconds/eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
     run.logger.write(counters.env_steps, record, kind="eval")
     if getattr(run, "selection", None) is not None:
         # Saved before the next train step donates the state's buffers.
