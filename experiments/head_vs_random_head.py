@@ -71,7 +71,8 @@ def train_head(cfg: PretrainConfig, bundle: EncoderBundle, train: FrameSet, log_
     t0 = time.perf_counter()
     for index in range(cfg.head_steps):
         rng = np.random.default_rng((cfg.seed, 1, index))
-        batch = train.clips(cfg.clip_frames, rng.integers(0, len(train), size=cfg.batch_size))
+        next_frame = cfg.head_objective == "next"
+        batch = train.sample(rng, cfg.batch_size, cfg.clip_frames, next_frame=next_frame)
         state, metrics = jit_step(state, backbone, batch, key_head_steps)
         if (index + 1) % log_every == 0 or index + 1 == cfg.head_steps:
             loss = float(metrics["loss/total"])

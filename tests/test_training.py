@@ -302,6 +302,25 @@ def test_train_config__encoder_is_only_for_hanoiworld(tmp_path):
         TrainConfig(agent="dreamerv3", encoder=tmp_path)
 
 
+def test_resolve_encoder__next_head_objective_trains_its_own_cached_bundle(tmp_path, monkeypatch):
+    import hanoiworld_jax.encoder as encoder_lib
+    from hanoiworld_jax.training import resolve_encoder
+
+    seen = []
+    monkeypatch.setattr(encoder_lib, "pretrain_encoder", lambda cfg: seen.append(cfg) or "b")
+    monkeypatch.chdir(tmp_path)
+    for objective in ("masked", "next"):
+        resolve_encoder(TrainConfig(preset="debug", encoder_head_objective=objective))
+    assert [cfg.head_objective for cfg in seen] == ["masked", "next"]
+    # Masked bundles keep their cache names; the next-frame head is never mistaken for one.
+    assert seen[0].out_dir.name == "highway-fast_debug_clip2_std_seed0"
+    assert seen[1].out_dir.name == "highway-fast_debug_clip2_next_std_seed0"
+    with pytest.raises(ValueError, match=r"encoder_head_objective must be one of \('masked'"):
+        TrainConfig(encoder_head_objective="future")
+    with pytest.raises(ValueError, match="--agent dreamerv3 has none"):
+        TrainConfig(agent="dreamerv3", encoder_head_objective="next")
+
+
 def test_train__encoder_may_be_a_converted_vjepa2_checkpoint(tmp_path, monkeypatch):
     import jax
     import numpy as np

@@ -433,6 +433,19 @@ def _read_json(path: Path) -> dict[str, Any]:
     return meta
 
 
+def bundle_head_objective(path: str | Path) -> str | None:
+    """The head-stage objective a bundle was trained with (``PretrainConfig.head_objective``,
+    recorded in its metadata); bundles written before the option are "masked". None when
+    ``path`` holds no readable ``bundle.json`` (a V-JEPA 2 checkpoint, a missing path)."""
+    try:
+        meta = json.loads((Path(path) / BUNDLE_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(meta, dict) or meta.get("format") != BUNDLE_FORMAT:
+        return None
+    return str((meta.get("metadata") or {}).get("head_objective", "masked"))
+
+
 def load_bundle(path: str | Path) -> EncoderBundle:
     """Loads an encoder bundle written by :func:`save_bundle` / ``pretrain_encoder``.
 

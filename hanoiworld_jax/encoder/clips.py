@@ -60,6 +60,22 @@ def previous_index(episode: np.ndarray) -> np.ndarray:
     return prev
 
 
+def next_pair_index(episode: np.ndarray) -> np.ndarray:
+    """Frames ``t`` whose next frame ``t + 1`` belongs to the same episode.
+
+    The pairs ``(t, t + 1)`` of the head stage's "next" objective: an episode's last frame has
+    no successor (the frame after it starts another episode), so it is never a ``t``.
+
+    Args:
+        episode: ``[N]`` episode id per frame; frames of an episode are consecutive in time.
+
+    Returns:
+        ``[M]`` int64, ascending; ``M = N - (number of episode runs)``.
+    """
+    episode = np.asarray(episode)
+    return np.flatnonzero(episode[1:] == episode[:-1]).astype(np.int64)
+
+
 def clip_batch(
     frames: np.ndarray,
     episode: np.ndarray,

@@ -46,6 +46,22 @@ MASK_GENERATORS: dict[str, MultiBlockSpec | FutureSpec] = {
 }
 """Named mask generators: V-JEPA 2's two multi-block generators and the future tubelet."""
 
+HEAD_OBJECTIVES = ("masked", "next")
+"""Objectives of the head stage: "masked" (the paper's: predict the EMA teacher's tokens of the
+same frame from a patch-masked view) and "next" (not the paper's: predict the teacher's tokens
+of the next frame o_{t+1} of the same episode from o_t's whole view)."""
+
+
+def check_head_objective(owner: str, field: str, value: object) -> str:
+    """Validates a head objective name.
+
+    Raises:
+        ValueError: naming ``owner.field`` and :data:`HEAD_OBJECTIVES`.
+    """
+    if value not in HEAD_OBJECTIVES:
+        raise ValueError(f"{owner}.{field} must be one of {HEAD_OBJECTIVES}, got {value!r}")
+    return str(value)
+
 
 def resolve_backbone_config(name: str) -> VJEPA2Config:
     """Backbone architecture by name: "debug" (:data:`DEBUG_BACKBONE`) or a V-JEPA 2 config.
@@ -185,10 +201,16 @@ class HeadTrainConfig:
     """Teacher bottleneck EMA momentum (eq:ema_update; 0.996 in the paper)."""
     loss_scales: EncoderLossScales = EncoderLossScales()
     """(alpha, beta, gamma) of L_encoder; the paper uses (1.0, 1.0, 0.1)."""
+    objective: Literal["masked", "next"] = "masked"
+    """What the student predicts (:data:`HEAD_OBJECTIVES`): "masked", the paper's, the teacher's
+    tokens of the same frame from a `mask_ratio`-masked view, L1 on the masked cells; "next"
+    (not the paper's), the teacher's tokens of the next frame of the episode from the whole
+    current frame, L1 on every cell (`mask_ratio` unused). The step then takes frame pairs."""
 
     def __post_init__(self) -> None:
         _positive(self, "steps", "batch_size", "lr", "grad_clip")
         _non_negative(self, "warmup_steps", "weight_decay")
+        check_head_objective("HeadTrainConfig", "objective", self.objective)
         if not 0.0 < self.mask_ratio < 1.0:
             raise ValueError(f"HeadTrainConfig.mask_ratio must be in (0, 1), got {self.mask_ratio}")
         if not 0.0 <= self.ema_tau < 1.0:
@@ -245,7 +267,14 @@ class PretrainConfig:
     head_lr: float = 1e-3
     """Peak learning rate of the head stage."""
     mask_ratio: float = 0.5
-    """Fraction of tokens masked in the head student's view."""
+    """Fraction of tokens masked in the head student's view (head_objective "masked")."""
+    head_objective: Literal["masked", "next"] = "masked"
+    """Head-stage objective. "masked" (the paper's): the student sees a patch-masked view of
+    o_t and predicts the EMA teacher's bottleneck tokens of o_t on the masked cells. "next"
+    (NOT the paper's; V-JEPA's future prediction applied to the head, action-free): the
+    student sees o_t whole and predicts the teacher's tokens of o_{t+1}, the next frame of the
+    same episode, on every cell (mask_ratio unused). Same VICReg terms; the bundle's
+    embedding is still the student's output on o_t."""
     ema_tau: float = 0.996
     """Teacher bottleneck EMA momentum of the head stage (paper: 0.996)."""
     features: int = 128
@@ -262,6 +291,15 @@ class PretrainConfig:
     probe_random_encoders: int = 3
     """Randomly initialised encoders (seeds) the trained one is compared with in the probe;
     probe.json reports each and their mean."""
+    mlp_probe: bool = True
+    """Fit a 2-layer MLP probe beside the ridge one (hanoiworld_jax.encoder.mlp_probe; a few
+    seconds per feature set): probe.json holds its scores under "mlp" next to each linear
+    result, probe.md shows both."""
+    ablation_bundles: bool = False
+    """Also write the agent-level ablation's encoders beside bundle/: bundle_random/ (random
+    backbone and random head, the probe's first random encoder) and bundle_random_head/ (the
+    trained backbone with that random head), each with embedding statistics of its own
+    embeddings of the training frames (hanoiworld_jax.encoder.ablation)."""
     holdout_fraction: float = 0.2
     """Fraction of episodes held out from encoder training and probe fitting (probe test set)."""
     checkpoint_every: int = 100
@@ -302,6 +340,7 @@ class PretrainConfig:
                 f"{sorted(MASK_GENERATORS)}, got {self.backbone_masks}"
             )
         check_clip_frames(self.clip_frames)
+        check_head_objective("PretrainConfig", "head_objective", self.head_objective)
         if not self.policies:
             raise ValueError("PretrainConfig.policies needs at least one scripted policy name")
         if not 0.0 < self.holdout_fraction < 1.0:
@@ -340,6 +379,7 @@ class PretrainConfig:
             warmup_steps=min(20, self.head_steps // 10),
             mask_ratio=self.mask_ratio,
             ema_tau=self.ema_tau,
+            objective=self.head_objective,
         )
 
     @property

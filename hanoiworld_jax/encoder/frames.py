@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hanoiworld_jax.encoder.clips import clip_batch
+from hanoiworld_jax.encoder.clips import clip_batch, next_pair_index
 
 LEADER_RANGE = 40.0
 """Metres; leader distances are clipped here. At highway scaling (1.25 px/m, ego at a quarter
@@ -75,6 +75,48 @@ class FrameSet:
         ``clip_frames`` 1, ``[M, 2, H, W, 3]`` ``(o_{t-1}, o_t)`` for 2 (the frame itself at an
         episode's first frame); see :func:`hanoiworld_jax.encoder.clips.clip_batch`."""
         return clip_batch(self.frames, self.episode, clip_frames, index)
+
+    def next_pair_index(self) -> np.ndarray:
+        """``[M]`` frames t whose next frame t + 1 is in the same episode (see
+        :func:`hanoiworld_jax.encoder.clips.next_pair_index`)."""
+        return next_pair_index(self.episode)
+
+    def next_clips(self, clip_frames: int, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Encoder inputs of the frames at ``index`` and of their next frames: ``(x_t,
+        x_{t+1})``, each as :meth:`clips` gives them.
+
+        Raises:
+            ValueError: if a frame at ``index`` is its episode's last (no next frame in it).
+        """
+        index = np.asarray(index)
+        bad = ~np.isin(index, self.next_pair_index())
+        if bad.any():
+            raise ValueError(
+                f"frames {index[bad].tolist()} are the last of their episodes: they have no "
+                "next frame in the same episode"
+            )
+        return self.clips(clip_frames, index), self.clips(clip_frames, index + 1)
+
+    def sample(
+        self, rng: np.random.Generator, batch_size: int, clip_frames: int, next_frame: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """A training batch: clips of ``batch_size`` frames drawn uniformly with replacement,
+        or with ``next_frame`` the pairs ``(clips at t, clips at t + 1)`` of frames t drawn
+        uniformly from :meth:`next_pair_index` (a pair never spans two episodes).
+
+        Raises:
+            ValueError: with ``next_frame``, if no episode has two frames.
+        """
+        if not next_frame:
+            return self.clips(clip_frames, rng.integers(0, len(self), size=batch_size))
+        pool = self.next_pair_index()
+        if not len(pool):
+            raise ValueError(
+                f"none of the {len(self)} frames has a next frame in its episode (every episode "
+                "is one frame long, e.g. a folder of PNG files): head_objective 'next' needs "
+                "episodes of consecutive frames (.npz files with an `episode` array)"
+            )
+        return self.next_clips(clip_frames, pool[rng.integers(0, len(pool), size=batch_size)])
 
     def split_episodes(self, holdout_fraction: float, seed: int) -> tuple[FrameSet, FrameSet]:
         """Splits by whole episodes (no temporal leakage): ``(train, held_out)``.

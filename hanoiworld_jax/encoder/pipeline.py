@@ -4,11 +4,15 @@
    episode into training frames and held-out frames (probe test set, never trained on).
 2. Backbone: V-JEPA pretraining from scratch (skipped with a converted checkpoint); the EMA
    target encoder becomes the frozen backbone, as V-JEPA evaluates its target encoder.
-3. Head: bottleneck + spatial predictor against the EMA teacher on the frozen backbone.
+3. Head: bottleneck + spatial predictor against the EMA teacher on the frozen backbone
+   (``head_objective``: the paper's masked prediction of the same frame, or "next", the
+   teacher's tokens of the episode's next frame).
 4. Outputs in ``out_dir``: ``config.json``, ``meta.json``, ``metrics.jsonl``,
    ``curves.png`` (head: L1 alignment, variance, covariance, total: the paper's appendix
    figures), ``curves_backbone.png``, ``checkpoints/{backbone,head}`` (orbax),
-   ``probe.json`` (trained vs randomly initialised encoder) and ``bundle/``.
+   ``probe.json`` and ``probe.md`` (trained vs randomly initialised encoder, linear and MLP
+   probes) and ``bundle/`` (with ``ablation_bundles``, also ``bundle_random/`` and
+   ``bundle_random_head/``, see :mod:`~hanoiworld_jax.encoder.ablation`).
 """
 
 from __future__ import annotations
@@ -26,19 +30,25 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from hanoiworld_jax.encoder.ablation import (
+    ablation_metadata,
+    random_encoder,
+    write_variant_bundles,
+)
 from hanoiworld_jax.encoder.bundle import EncoderBundle, embedding_statistics, save_bundle
 from hanoiworld_jax.encoder.clips import check_clip_frames
 from hanoiworld_jax.encoder.config import PretrainConfig, resolve_backbone_config
 from hanoiworld_jax.encoder.frames import LABEL_KEYS, FrameSet, collect_frames, load_frame_dir
+from hanoiworld_jax.encoder.mlp_probe import mlp_probe
 from hanoiworld_jax.encoder.probe import (
     constant_scores,
     linear_probe,
     mean_scores,
     pixel_features,
+    probe_markdown,
 )
 from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
-from hanoiworld_jax.vjepa2.model import VisionTransformer
 
 CURVE_PANELS = (
     ("loss/align", "L1 alignment (student predictor vs teacher bottleneck)"),
@@ -160,8 +170,12 @@ def _train_stage(
     batch_size: int,
     log: MetricsLog,
     clip_frames: int,
+    next_frame: bool = False,
 ) -> Any:
     """Generic loop: sample a batch of clips, step, log every N, checkpoint every M (orbax).
+
+    With ``next_frame`` a batch is the pair ``(clips at t, clips at t + 1)`` of frames t drawn
+    from those whose next frame is in the same episode (:meth:`FrameSet.sample`).
 
     The state comes from the stage's latest checkpoint when resuming (restored against the
     abstract shapes of ``init_state``, so nothing is initialised or compiled for it), else from
@@ -190,8 +204,7 @@ def _train_stage(
         for step in range(start, num_steps):
             # Per-step host RNG from (seed, stage, step): a resumed run draws the same batches.
             rng = np.random.default_rng((cfg.seed, stage_id, step))
-            index = rng.integers(0, len(frames), size=batch_size)
-            batch = frames.clips(clip_frames, index)
+            batch = frames.sample(rng, batch_size, clip_frames, next_frame=next_frame)
             state, metrics = step_fn(state, batch)
             done = step + 1
             if done % cfg.log_every == 0 or done == num_steps:
@@ -216,35 +229,6 @@ def _train_stage(
     return state
 
 
-def _random_encoder(
-    cfg: PretrainConfig,
-    backbone_config: Any,
-    init_head: Callable[[jax.Array], Any],
-    init_backbone: Callable[[jax.Array], Any] | None,
-    key: jax.Array,
-) -> EncoderBundle:
-    """Same architecture, randomly initialised backbone and head: the probe's baseline.
-
-    Reuses the stages' (already compiled) initialisers where there are some.
-    """
-    key_backbone, key_head = jax.random.split(key)
-    if init_backbone is not None:
-        backbone_params = init_backbone(key_backbone).params["encoder"]
-    else:
-        video = np.zeros((1, 1, cfg.image_size, cfg.image_size, 3), np.float32)
-        init = jax.jit(VisionTransformer(backbone_config).init)
-        backbone_params = init(key_backbone, video)["params"]
-    head_params = init_head(key_head).params
-    return EncoderBundle(
-        backbone_config,
-        backbone_params,
-        cfg.head,
-        head_params,
-        cfg.image_size,
-        clip_frames=cfg.clip_frames,
-    )
-
-
 def _probe(
     cfg: PretrainConfig,
     trained: EncoderBundle,
@@ -254,16 +238,20 @@ def _probe(
 ) -> dict[str, Any]:
     """probe.json: the trained encoder, the random encoders (mean and each), the same for the
     backbone tokens alone (pooled like the embedding, no head), pixels and the constant
-    (training mean / majority lane) floor."""
+    (training mean / majority lane) floor. Each entry is the linear probe's result, with the
+    MLP probe's beside it under "mlp" (when ``cfg.mlp_probe``)."""
     missing = [k for k in LABEL_KEYS if k not in train.labels or k not in test.labels]
     if missing:
         return {"skipped": f"frames carry no probe labels {missing} (a frame folder without them)"}
     train_clips, test_clips = train.clips(cfg.clip_frames), test.clips(cfg.clip_frames)
 
     def score(train_x: np.ndarray, test_x: np.ndarray) -> dict[str, Any]:
-        return linear_probe(
-            train_x, train.labels, test_x, test.labels, train_episode=train.episode, seed=cfg.seed
-        )
+        """The linear probe's scores, with the MLP probe's under "mlp" (same frames, split)."""
+        args = (train_x, train.labels, test_x, test.labels)
+        result = linear_probe(*args, train_episode=train.episode, seed=cfg.seed)
+        if cfg.mlp_probe:
+            result["mlp"] = mlp_probe(*args, train_episode=train.episode, seed=cfg.seed)
+        return result
 
     def score_encoder(encoder: EncoderBundle) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -333,6 +321,12 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
             f"only {len(train)} training frames after holding out {cfg.holdout_fraction:.0%} "
             f"of the episodes, fewer than batch_size={cfg.batch_size}; give more frames"
         )
+    if cfg.head_objective == "next" and not len(train.next_pair_index()):
+        # Fail before backbone pretraining spends its minutes, not at the head stage.
+        raise ValueError(
+            "head_objective 'next' needs frames with a next frame in the same episode; none "
+            f"of the {len(train)} training frames has one (every episode is one frame long)"
+        )
     timings["frames_s"] = time.perf_counter() - t0
 
     root = jax.random.key(cfg.seed)
@@ -388,6 +382,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         cfg.batch_size,
         log,
         cfg.clip_frames,
+        next_frame=cfg.head_objective == "next",
     )
     timings["head_s"] = time.perf_counter() - t0
 
@@ -414,7 +409,7 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
     if cfg.probe:
         t0 = time.perf_counter()
         randoms = [
-            _random_encoder(
+            random_encoder(
                 cfg, backbone_config, init_head, init_bb, jax.random.fold_in(key_random, i)
             )
             for i in range(cfg.probe_random_encoders)
@@ -422,10 +417,21 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
         probe = _probe(cfg, trained, randoms, train, held_out)
         timings["probe_s"] = time.perf_counter() - t0
     (out / "probe.json").write_text(json.dumps(probe, indent=2) + "\n")
+    (out / "probe.md").write_text(probe_markdown(probe))
 
     # Standardise the embedding the agent reads with the training frames' statistics
     # (embedding_statistics says why); the probe above scored the raw embedding.
-    embed_norm = embedding_statistics(trained.embed_many(train.clips(cfg.clip_frames)))
+    train_clips = train.clips(cfg.clip_frames)
+    embed_norm = embedding_statistics(trained.embed_many(train_clips))
+    if cfg.ablation_bundles:
+        # The agent-level ablation's encoders; the random one is the probe's random encoder 0.
+        t0 = time.perf_counter()
+        random = random_encoder(
+            cfg, backbone_config, init_head, init_bb, jax.random.fold_in(key_random, 0)
+        )
+        metadata = ablation_metadata(cfg, out, cfg.seed, len(train))
+        write_variant_bundles(out, trained, random, train_clips, metadata)
+        timings["ablation_bundles_s"] = time.perf_counter() - t0
 
     timings["total_s"] = time.perf_counter() - wall0
     timings["total_cpu_s"] = time.process_time() - cpu0
@@ -444,11 +450,13 @@ def pretrain_encoder(cfg: PretrainConfig) -> Path:
             "backbone_source": backbone_source,
             "backbone_name": None if cfg.backbone_checkpoint else cfg.backbone,
             "head_steps": cfg.head_steps,
+            "head_objective": cfg.head_objective,
             "mask_ratio": cfg.mask_ratio,
             "ema_tau": cfg.ema_tau,
             "train_frames": len(train),
             "probe": probe,
             "seed": cfg.seed,
+            "variant": "trained",  # of the encoder ablation (encoder.ablation)
         },
         clip_frames=cfg.clip_frames,
         embed_norm=embed_norm,

@@ -1,4 +1,4 @@
-"""Linear probe on frozen embeddings (host world: NumPy, float64).
+"""Linear probe on frozen embeddings (host world: NumPy, float64), and probe.md's table.
 
 Ridge regression from a frame's embedding to simulator quantities, fitted on training frames
 and scored on held-out episodes:
@@ -10,7 +10,8 @@ and scored on held-out episodes:
 
 Features are standardised with the training statistics. The ridge strength is chosen per label
 from :data:`LAMBDAS` on an episode-wise 80/20 split of the training frames, then the probe is
-refitted on all of them. One eigendecomposition of ``X^T X`` serves every strength.
+refitted on all of them. One eigendecomposition of ``X^T X`` serves every strength. The
+nonlinear probe beside it (same split, same scores) is :mod:`~hanoiworld_jax.encoder.mlp_probe`.
 """
 
 from __future__ import annotations
@@ -107,12 +108,57 @@ RANDOM_KEYS = ("speed_r2", "leader_distance_r2", "lane_accuracy")
 
 
 def mean_scores(per_seed: list[dict]) -> dict:
-    """Mean of :data:`RANDOM_KEYS` over several probe results, with each seed's values."""
+    """Mean of :data:`RANDOM_KEYS` over several probe results, with each seed's values (and the
+    same for their MLP probes under "mlp" when every result has one)."""
     out: dict = {k: float(np.mean([r[k] for r in per_seed])) for k in RANDOM_KEYS}
     out.update({f"{k}_per_seed": [float(r[k]) for r in per_seed] for k in RANDOM_KEYS})
     for key in ("lane_majority_accuracy", "n_train", "n_test"):
         out[key] = per_seed[0][key]
+    if per_seed and all("mlp" in r for r in per_seed):
+        out["mlp"] = mean_scores([r["mlp"] for r in per_seed])
     return out
+
+
+SUMMARY_ROWS = (
+    (("trained",), "trained encoder"),
+    (("random",), "random encoders (mean)"),
+    (("backbone_tokens", "trained"), "trained backbone tokens (no head)"),
+    (("backbone_tokens", "random"), "random backbone tokens (mean)"),
+    (("pixels",), "pixels (2x2 block means)"),
+    (("constant",), "constant (training mean, majority lane)"),
+)
+"""probe.md's rows: where in probe.json, and the row's name."""
+
+
+def probe_markdown(probe: Mapping) -> str:
+    """probe.md: probe.json's held-out scores as one table, the linear (ridge) and the MLP probe
+    side by side per label (the MLP columns read "-" where it was not run)."""
+    if "skipped" in probe:
+        return f"# Probe\n\nSkipped: {probe['skipped']}\n"
+    lines = [
+        "# Probe on held-out episodes",
+        "",
+        f"{probe['trained']['n_train']} training frames, {probe['trained']['n_test']} held-out "
+        f"frames ({probe['held_out_episodes']} episodes); embedding dimension "
+        f"{probe['embed_dim']}. R^2 for speed and leader distance (0 = the training mean), lane "
+        f"accuracy (majority class: {probe['trained']['lane_majority_accuracy']:.3f}).",
+        "",
+        "| features | speed R^2 linear | speed R^2 MLP | leader distance R^2 linear "
+        "| leader distance R^2 MLP | lane accuracy linear | lane accuracy MLP |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path, name in SUMMARY_ROWS:
+        entry = probe
+        for key in path:
+            entry = entry[key]
+        mlp = entry.get("mlp", {})
+        cells = [
+            f"{value:.3f}" if value is not None else "-"
+            for key in RANDOM_KEYS
+            for value in (entry[key], mlp.get(key))
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def constant_scores(
@@ -130,6 +176,30 @@ def constant_scores(
     return out
 
 
+def check_labels(train_labels: Mapping[str, np.ndarray], test_labels: Mapping[str, np.ndarray]):
+    """ValueError naming the probe labels either set lacks."""
+    missing = [k for k in ("speed", "lane", "leader_distance") if k not in train_labels]
+    missing += [k for k in ("speed", "lane", "leader_distance") if k not in test_labels]
+    if missing:
+        raise ValueError(f"probe labels missing: {sorted(set(missing))}")
+
+
+def validation_split(n: int, train_episode: np.ndarray | None, seed: int) -> np.ndarray:
+    """``[n]`` bool, True for the validation frames both probes select their settings on: a
+    fifth of the training episodes (when there are at least 5), else a random fifth of the
+    frames; never empty, never everything."""
+    rng = np.random.default_rng(seed)
+    if train_episode is not None and len(np.unique(train_episode)) >= 5:
+        episodes = np.unique(train_episode)
+        val_eps = rng.choice(episodes, size=max(1, len(episodes) // 5), replace=False)
+        is_val = np.isin(train_episode, val_eps)
+    else:
+        is_val = rng.random(n) < 0.2
+    if is_val.all() or not is_val.any():
+        is_val = np.arange(n) >= int(0.8 * n)
+    return is_val
+
+
 def _targets(labels: Mapping[str, np.ndarray], classes: np.ndarray) -> np.ndarray:
     lane = np.asarray(labels["lane"])
     one_hot = (lane[:, None] == classes[None, :]).astype(np.float64)
@@ -143,7 +213,10 @@ def _targets(labels: Mapping[str, np.ndarray], classes: np.ndarray) -> np.ndarra
     )
 
 
-def _scores(pred: np.ndarray, labels: Mapping[str, np.ndarray], classes: np.ndarray) -> dict:
+def label_scores(pred: np.ndarray, labels: Mapping[str, np.ndarray], classes: np.ndarray) -> dict:
+    """Both probes' scores of ``pred [m, 2 + C]`` = (speed, leader distance, one score per lane
+    class in ``classes``; the arg-max is the predicted lane): ``{"speed", "leader_distance"}``
+    R^2 and ``"lane"`` accuracy."""
     lane_pred = classes[np.argmax(pred[:, 2:], axis=1)]
     return {
         "speed": r2_score(labels["speed"], pred[:, 0]),
@@ -175,27 +248,16 @@ def linear_probe(
         ``{"speed_r2", "leader_distance_r2", "lane_accuracy", "lane_majority_accuracy",
         "lambda": {label: chosen strength}, "n_train", "n_test"}``.
     """
-    missing = [k for k in ("speed", "lane", "leader_distance") if k not in train_labels]
-    missing += [k for k in ("speed", "lane", "leader_distance") if k not in test_labels]
-    if missing:
-        raise ValueError(f"probe labels missing: {sorted(set(missing))}")
+    check_labels(train_labels, test_labels)
     classes = np.unique(np.asarray(train_labels["lane"]))
     y_train = _targets(train_labels, classes)
-    rng = np.random.default_rng(seed)
     n = len(train_x)
-    if train_episode is not None and len(np.unique(train_episode)) >= 5:
-        episodes = np.unique(train_episode)
-        val_eps = rng.choice(episodes, size=max(1, len(episodes) // 5), replace=False)
-        is_val = np.isin(train_episode, val_eps)
-    else:
-        is_val = rng.random(n) < 0.2
-    if is_val.all() or not is_val.any():
-        is_val = np.arange(n) >= int(0.8 * n)
+    is_val = validation_split(n, train_episode, seed)
     val_labels = {k: np.asarray(v)[is_val] for k, v in train_labels.items()}
     path = RidgePath(train_x[~is_val], y_train[~is_val])
     best: dict[str, tuple[float, float]] = {}
     for lam in LAMBDAS:
-        scores = _scores(path.predict(train_x[is_val], lam), val_labels, classes)
+        scores = label_scores(path.predict(train_x[is_val], lam), val_labels, classes)
         for name, value in scores.items():
             if name not in best or value > best[name][0]:
                 best[name] = (value, lam)
@@ -203,7 +265,7 @@ def linear_probe(
     result: dict = {"lambda": {}}
     for name in ("speed", "leader_distance", "lane"):
         lam = best[name][1]
-        scores = _scores(full.predict(test_x, lam), test_labels, classes)
+        scores = label_scores(full.predict(test_x, lam), test_labels, classes)
         result["lambda"][name] = lam
         key = "lane_accuracy" if name == "lane" else f"{name}_r2"
         result[key] = scores[name]

@@ -10,6 +10,8 @@ Two factories, each returning ``(init, step)`` pure functions to be jitted by th
   sees only the visible tokens of a random patch mask, the student bottleneck projects them, the
   mask token Delta_y fills the masked cells and the spatial predictor predicts every token; the
   teacher (EMA bottleneck) projects the backbone tokens of the full frame. Loss L_encoder.
+  With ``HeadTrainConfig.objective = "next"`` (not the paper's) the student instead sees o_t
+  whole and predicts the teacher's tokens of the next frame o_{t+1} (:func:`next_head_loss`).
 
 The head step's L_encoder terms can be extended or replaced by user terms
 (``make_head_step(..., losses={name: LossTerm(fn, scale)})``, each ``fn`` a pure function of an
@@ -246,12 +248,75 @@ def head_loss(
     tokens = scatter_tokens(visible_tokens, patch_mask.keep_ids, num_tokens)
     prediction = head.module().apply({"params": student}, tokens, patch_mask.mask, grid)
     target = teacher_tokens(teacher, full_tokens, head.features)
+    return _encoder_loss(
+        prediction, target, patch_mask.mask, tokens, full_tokens, grid, scales, losses
+    )
+
+
+def next_head_loss(
+    student: Params,
+    teacher: Params,
+    tokens: Array,
+    next_tokens: Array,
+    grid: tuple[int, int],
+    head: HeadConfig,
+    scales: EncoderLossScales = EncoderLossScales(),
+    losses: Mapping[str, extend.LossTerm] | extend.LossTerms | None = None,
+) -> tuple[Array, Metrics]:
+    """L_encoder of the "next" head objective (NOT the paper's): predict o_{t+1} from o_t.
+
+    The student sees o_t's tokens whole and predicts the EMA teacher bottleneck's tokens of the
+    next frame o_{t+1} of the same episode; L1 on every cell plus the same VICReg terms on the
+    student's prediction (eq:jepa_loss with y = o_{t+1}, action-free future prediction as in
+    V-JEPA, applied to the head).
+
+    Args:
+        student: :class:`JEPAHead` parameters.
+        teacher: ``{"bottleneck": ...}`` EMA teacher parameters (receive no gradient).
+        tokens: ``[B, N, C]`` frozen-backbone tokens of o_t (the student's view).
+        next_tokens: ``[B, N, C]`` frozen-backbone tokens of o_{t+1} (the teacher's view).
+        grid: ``(h, w)`` with ``h * w = N``.
+        head: head architecture.
+        scales: L_encoder weights.
+        losses: user terms, as :func:`head_loss`; their :class:`EncoderLossInputs` hold
+            ``mask`` all True (every cell scored), ``tokens`` = o_t's and ``full_tokens`` =
+            o_{t+1}'s backbone tokens.
+
+    Returns:
+        ``(loss, metrics)`` with the keys of :func:`head_loss`.
+    """
+    batch, num_tokens, _ = tokens.shape
+    # No input mask: the student runs exactly the path of the agent's embedding of o_t
+    # (JEPAHead.embed: bottleneck + spatial predictor on the whole frame), so what it learns
+    # is what the bundle computes; hiding cells too would add a second corruption the
+    # embedding never sees, and o_{t+1} is already unknown to the student without it.
+    visible = jnp.zeros((batch, num_tokens), bool)
+    prediction = head.module().apply({"params": student}, tokens, visible, grid)
+    target = teacher_tokens(teacher, next_tokens, head.features)
+    # Every cell is scored: each one of o_{t+1} is a prediction (none was seen).
+    scored = jnp.ones((batch, num_tokens), bool)
+    return _encoder_loss(prediction, target, scored, tokens, next_tokens, grid, scales, losses)
+
+
+def _encoder_loss(
+    prediction: Array,
+    target: Array,
+    mask: Array,
+    tokens: Array,
+    full_tokens: Array,
+    grid: tuple[int, int],
+    scales: EncoderLossScales,
+    losses: Mapping[str, extend.LossTerm] | extend.LossTerms | None,
+) -> tuple[Array, Metrics]:
+    """L_encoder with the user terms, and ``embed_std``: the part both objectives share.
+
+    ``mask`` ``[B, N]`` marks the cells the L1 alignment scores."""
     terms = head_loss_terms(losses)
     if terms:
         inputs = EncoderLossInputs(
             prediction=prediction,
             target=target,
-            mask=patch_mask.mask,
+            mask=mask,
             tokens=tokens,
             full_tokens=full_tokens,
             grid=tuple(grid),
@@ -269,9 +334,9 @@ def head_loss(
             return fn
 
         registry, weights = extend.extend_registry(ENCODER_LOSSES, scales, terms, adapt)
-        loss, metrics = encoder_loss(prediction, target, patch_mask.mask, weights, registry)
+        loss, metrics = encoder_loss(prediction, target, mask, weights, registry)
     else:
-        loss, metrics = encoder_loss(prediction, target, patch_mask.mask, scales)
+        loss, metrics = encoder_loss(prediction, target, mask, scales)
     flat = prediction.reshape(-1, prediction.shape[-1])
     metrics["embed_std"] = jnp.mean(jnp.std(flat, axis=0))
     return loss, metrics
@@ -317,7 +382,10 @@ def make_head_step(
     Returns:
         ``init(key) -> HeadState`` (jitted) and
         ``step(state, backbone_params, frames, key) -> (state, metrics)`` with ``frames``
-        uint8 ``[B, H, W, 3]`` or clips ``[B, 2, H, W, 3]``.
+        uint8 ``[B, H, W, 3]`` or clips ``[B, 2, H, W, 3]``; with ``train.objective ==
+        "next"``, ``frames`` is a pair ``(frames_t, frames_t+1)`` of such arrays (the next
+        frame of the same episode: :meth:`FrameSet.sample` with ``next_frame=True``) and
+        ``key`` is unused (no mask is drawn).
         The backbone parameters are an argument (frozen, never updated or differentiated).
     """
     terms = head_loss_terms(losses)
@@ -341,15 +409,42 @@ def make_head_step(
             opt_state=optimizer.init(params),
         )
 
+    def check_frames(frames: Any) -> None:
+        # Trace-time check: a pair fed to the masked step (or one array to the next-frame
+        # step) would otherwise fail deep inside preprocessing with a shape error.
+        if isinstance(frames, tuple | list) != (train.objective == "next"):
+            raise ValueError(
+                f"head objective {train.objective!r} steps take "
+                + ("a pair (frames_t, frames_t+1)" if train.objective == "next" else "one array")
+                + f" of frames, got {type(frames).__name__}"
+            )
+
     def step(
-        state: HeadState, backbone_params: Params, frames: Array, key: Array
+        state: HeadState, backbone_params: Params, frames: Any, key: Array
     ) -> tuple[HeadState, Metrics]:
+        check_frames(frames)
+        # The backbone is frozen: stop_gradient makes that explicit (and prunes its backward).
+        variables = {"params": jax.lax.stop_gradient(backbone_params)}
+        if train.objective == "next":
+            del key  # nothing random: no mask is drawn
+            current, following = frames
+            tokens = backbone.apply(variables, preprocess_frames(current, image_size))
+            next_tokens = backbone.apply(variables, preprocess_frames(following, image_size))
+            grads, metrics = jax.grad(next_head_loss, has_aux=True)(
+                state.params,
+                state.teacher,
+                tokens,
+                next_tokens,
+                grid,
+                head,
+                train.loss_scales,
+                terms,
+            )
+            return apply_update(state, grads, metrics)
         video = preprocess_frames(frames, image_size)
         patch_mask = random_patch_mask(
             jax.random.fold_in(key, state.step), video.shape[0], num_tokens, train.mask_ratio
         )
-        # The backbone is frozen: stop_gradient makes that explicit (and prunes its backward).
-        variables = {"params": jax.lax.stop_gradient(backbone_params)}
         full_tokens = backbone.apply(variables, video)
         visible_tokens = backbone.apply(variables, video, patch_mask.keep_ids)
         grads, metrics = jax.grad(head_loss, has_aux=True)(
@@ -363,6 +458,12 @@ def make_head_step(
             train.loss_scales,
             terms,
         )
+        return apply_update(state, grads, metrics)
+
+    def apply_update(
+        state: HeadState, grads: Params, metrics: Metrics
+    ) -> tuple[HeadState, Metrics]:
+        """AdamW on the student, then the teacher's EMA (eq:ema_update); both objectives."""
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         teacher = ema_update(state.teacher, {"bottleneck": params["bottleneck"]}, train.ema_tau)

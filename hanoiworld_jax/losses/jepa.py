@@ -163,11 +163,16 @@ class EncoderLossInputs:
     Attributes:
         prediction: [B, N, D] the student's predicted tokens at every position (grad).
         target: [B, N, D] the EMA teacher bottleneck's tokens of the full frame.
-        mask: [B, N] bool, True where the patch was masked in the student's view.
+        mask: [B, N] bool, True where the patch was masked in the student's view (the cells
+            the L1 alignment scores).
         tokens: [B, N, C] the student's input: frozen-backbone tokens of the visible patches
             (zeros at masked positions).
         full_tokens: [B, N, C] frozen-backbone tokens of the full frame (the teacher's view).
         grid: ``(h, w)`` token grid, ``h * w = N`` (static).
+
+    With the head objective "next" (``HeadTrainConfig.objective``, not the paper's) the
+    teacher's view is the next frame: ``target`` and ``full_tokens`` are o_{t+1}'s, ``tokens``
+    are o_t's whole tokens, and ``mask`` is all True (every cell is scored).
     """
 
     prediction: Array

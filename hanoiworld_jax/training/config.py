@@ -147,6 +147,12 @@ class TrainConfig:
     """Encoder bundle directory (from `hanoiworld pretrain-encoder`), or a converted V-JEPA 2
     checkpoint (`hanoiworld convert-vjepa2` OUT: its head stage is trained now); default: train
     a bundle now with the preset's encoder config, or reuse the one cached under runs/encoders/."""
+    encoder_head_objective: Literal["masked", "next"] = "masked"
+    """HanoiWorld's encoder head objective (`hanoiworld pretrain-encoder --head-objective`):
+    masked (the paper's) or next (NOT the paper's: the head predicts the EMA teacher's tokens of
+    the next frame of the episode). Applies when the encoder is trained now (cached apart from
+    masked bundles); an --encoder bundle must have been trained with it (checked). Run
+    directory runs/hanoiworld-next_<task>_..."""
     run_dir: Path | None = None
     """Run directory (default: runs/<agent>_<task>_<preset>_seed<seed>)."""
     resume: bool = False
@@ -274,6 +280,7 @@ class TrainConfig:
                 f"encoder bundle {self.encoder} does not exist; train one with "
                 "`hanoiworld pretrain-encoder` or leave --encoder out to train one now"
             )
+        self._check_encoder_head_objective()
 
     @property
     def schedule(self) -> RunPreset:
@@ -335,6 +342,28 @@ class TrainConfig:
             return base, apply_overrides(pixel_config(size), self.pixel_config)
         return base
 
+    def _check_encoder_head_objective(self) -> None:
+        """A valid name, for the agent with a frozen encoder, and the one an --encoder bundle
+        was trained with: a flag that would be silently ignored is refused instead."""
+        from hanoiworld_jax.encoder.bundle import bundle_head_objective
+        from hanoiworld_jax.encoder.config import check_head_objective
+
+        objective = self.encoder_head_objective
+        check_head_objective("TrainConfig", "encoder_head_objective", objective)
+        if objective != "masked" and self.agent != "hanoiworld":
+            raise ValueError(
+                f"--encoder-head-objective {objective} is for the hanoiworld agent's frozen "
+                f"encoder; --agent {self.agent} has none"
+            )
+        # None for a converted V-JEPA 2 checkpoint: its head stage runs now, with `objective`.
+        recorded = None if self.encoder is None else bundle_head_objective(self.encoder)
+        if recorded is not None and recorded != objective:
+            raise ValueError(
+                f"encoder bundle {self.encoder} was trained with head objective {recorded!r}, "
+                f"but encoder_head_objective is {objective!r}: pass --encoder-head-objective "
+                f"{recorded} (or another bundle)"
+            )
+
     def _check_kinematics(self) -> None:
         """``--obs kinematics`` is the DreamerV3 agent's own vector path (its encoder trains
         with the world model), on a highway-env task; anything else is refused by name."""
@@ -365,8 +394,13 @@ class TrainConfig:
     @property
     def agent_name(self) -> str:
         """The agent as run directories and tables name it: ``<agent>-kinematics`` for the
-        kinematics control, else ``agent``."""
-        return self.agent if self.obs == "frames" else f"{self.agent}-{self.obs}"
+        kinematics control, ``hanoiworld-next`` for the next-frame encoder head, else
+        ``agent``."""
+        if self.obs != "frames":
+            return f"{self.agent}-{self.obs}"
+        if self.encoder_head_objective != "masked":
+            return f"{self.agent}-{self.encoder_head_objective}"
+        return self.agent
 
     @property
     def out_dir(self) -> Path:

@@ -49,7 +49,9 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
     task = resolve_task(cfg.task).safe_name
     # "_std": bundles that standardise their embedding (encoder.bundle.embedding_statistics);
     # the ones cached before are not reused for new runs (old runs keep reading theirs).
-    name = f"{task}_{preset_name}{tag}_clip{clip}_std_seed{cfg.seed}"
+    # The non-paper head objective is in the name too (masked bundles keep their old names).
+    objective = "" if cfg.encoder_head_objective == "masked" else f"_{cfg.encoder_head_objective}"
+    name = f"{task}_{preset_name}{tag}_clip{clip}{objective}_std_seed{cfg.seed}"
     out_dir = Path("runs") / "encoders" / name
     bundle = out_dir / "bundle"
     if (bundle / "bundle.json").exists():
@@ -71,6 +73,7 @@ def resolve_encoder(cfg: TrainConfig) -> Path:
         seed=cfg.seed,
         progress=cfg.progress,
         backbone_checkpoint=checkpoint,
+        head_objective=cfg.encoder_head_objective,
     )
     return Path(pretrain_encoder(pretrain_cfg))
 
@@ -91,6 +94,9 @@ class Observation:
     clip_frames: int = 1
     """Frames per encoder input (the bundle's): with 2, ``encode`` takes clips
     ``[N, 2, 64, 64, 3]`` (previous, current frame) built by a ``FrameHistory``."""
+    bundle: Any = None
+    """The loaded encoder bundle whose ``embed`` is ``encode`` (HanoiWorld), or None: the
+    collector's act path runs it inside the act function's jitted call."""
 
     def frames_to_obs(self, frames: np.ndarray) -> np.ndarray:
         """uint8 frames [N, 64, 64, 3] (clips [N, 2, 64, 64, 3] when ``clip_frames`` is 2)
@@ -141,4 +147,5 @@ def setup_observation(cfg: TrainConfig, bundle_path: str | Path | None = None) -
         bundle.embed,
         str(path),
         clip_frames=bundle.clip_frames,
+        bundle=bundle,
     )

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hanoiworld_jax.encoder.clips import FrameHistory, check_clip_frames, clip_batch, previous_index
+from hanoiworld_jax.encoder.clips import (
+    FrameHistory,
+    check_clip_frames,
+    clip_batch,
+    next_pair_index,
+    previous_index,
+)
 from hanoiworld_jax.encoder.frames import FrameSet
 
 
@@ -72,3 +78,36 @@ def test_clip_batch__longer_clips_reach_back_and_repeat_the_episode_start():
     np.testing.assert_array_equal(clips[4, :, 0, 0, 0], [3, 3, 3, 4])
     with pytest.raises(ValueError, match=">= 1"):
         clip_batch(frames, episode, 0)
+
+
+def test_next_pair_index__never_pairs_an_episodes_last_frame():
+    episode = np.array([0, 0, 0, 1, 1, 2, 3, 3])
+    # Frames 2, 4, 5 and 7 end their episodes (5 is a one-frame episode): never a t.
+    np.testing.assert_array_equal(next_pair_index(episode), [0, 1, 3, 6])
+    np.testing.assert_array_equal(next_pair_index(np.array([4])), np.zeros(0, np.int64))
+
+
+def test_frame_set_sample__next_frame_pairs_stay_in_their_episode():
+    # Episode 1 is held out (as split_episodes would): episodes 0 and 2 become neighbours in
+    # the training set, and frame 1 (episode 0's last) must not be paired with frame 4.
+    fs = FrameSet(frames=_numbered(7), episode=np.array([0, 0, 1, 1, 2, 2, 2]))
+    train = fs.subset(np.isin(fs.episode, [0, 2]))
+    np.testing.assert_array_equal(train.next_pair_index(), [0, 2, 3])
+    current, following = train.sample(np.random.default_rng(0), 64, 2, next_frame=True)
+    assert current.shape == following.shape == (64, 2, 4, 4, 3)
+    now, nxt = current[:, 1, 0, 0, 0], following[:, 1, 0, 0, 0]  # o_t and o_{t+1} ids
+    assert set(zip(now.tolist(), nxt.tolist(), strict=True)) == {(0, 1), (4, 5), (5, 6)}
+    # Clips of two: (o_{t-1}, o_t) then (o_t, o_{t+1}); an episode start repeats its frame.
+    np.testing.assert_array_equal(following[:, 0], current[:, 1])
+    with pytest.raises(ValueError, match=r"\[1\] are the last of their episodes"):
+        train.next_clips(1, np.array([0, 1]))
+    single = FrameSet(frames=_numbered(3), episode=np.arange(3))
+    with pytest.raises(ValueError, match="head_objective 'next' needs episodes"):
+        single.sample(np.random.default_rng(0), 4, 1, next_frame=True)
+
+
+def test_frame_set_sample__default_draws_the_frames_as_before():
+    fs = FrameSet(frames=_numbered(6), episode=np.array([0, 0, 0, 1, 1, 2]))
+    got = fs.sample(np.random.default_rng((0, 1, 5)), 8, 2)
+    index = np.random.default_rng((0, 1, 5)).integers(0, 6, size=8)
+    np.testing.assert_array_equal(got, fs.clips(2, index))

@@ -63,3 +63,25 @@ def test_presets__debug_is_small_and_default_is_the_paper_head():
     assert default.task == "highway-fast"
     assert (default.features, default.ema_tau) == (128, 0.996)
     assert default.head_train.loss_scales == config_lib.EncoderLossScales(1.0, 1.0, 0.1)
+    assert default.head_objective == default.head_train.objective == "masked"  # the paper's
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (
+            lambda: config_lib.PretrainConfig(head_objective="future"),
+            "PretrainConfig.head_objective",
+        ),
+        (lambda: config_lib.HeadTrainConfig(objective="Next"), "HeadTrainConfig.objective"),
+    ],
+)
+def test_head_objective__bad_value_names_the_field_and_the_choices(make, field):
+    with pytest.raises(ValueError, match=rf"{field} must be one of \('masked', 'next'\)"):
+        make()
+
+
+def test_head_objective__next_reaches_the_head_stage():
+    cfg = config_lib.PretrainConfig(head_objective="next")
+    assert cfg.head_train.objective == "next"
+    assert cfg.to_dict()["head_objective"] == "next"  # config.json records it

@@ -91,8 +91,10 @@ def test_jepa_head__mask_token_fills_masked_cells():
     params = dict(params, mask_token=jnp.arange(8.0))
     mask = jnp.ones((2, 16), bool)
     out = _APPLY({"params": params}, tokens, mask, GRID)
-    # Everything masked: every sample sees the same constant grid, so the outputs agree.
-    np.testing.assert_allclose(out[0], out[1], rtol=1e-6)
+    # Everything masked: every sample sees the same constant grid, so the outputs agree (to
+    # float rounding: XLA may take another vector path for another batch row; on an AMD EPYC
+    # host one element of 128 differed by 3e-8 at 0.0079, beyond rtol 1e-6 alone).
+    np.testing.assert_allclose(out[0], out[1], rtol=1e-6, atol=1e-6)
 
 
 def test_jepa_head__embed_equals_unmasked_student():

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import imageio.v3 as iio
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,14 @@ import numpy as np
 import optax
 import pytest
 
-from hanoiworld_jax.encoder import PRESETS, FrameSet, load_bundle, pretrain_encoder
+from hanoiworld_jax.encoder import (
+    PRESETS,
+    FrameSet,
+    ablation,
+    load_bundle,
+    load_frame_dir,
+    pretrain_encoder,
+)
 from hanoiworld_jax.encoder.config import HeadConfig
 from hanoiworld_jax.encoder.masking import random_patch_mask
 from hanoiworld_jax.encoder.steps import head_loss
@@ -31,18 +39,23 @@ def fake_road_frames(n: int, seed: int) -> FrameSet:
     lane = rng.integers(0, 3, n).astype(np.int32)
     distance = rng.uniform(5.0, 40.0, n).astype(np.float32)
     speed = (20.0 + 0.2 * distance + rng.normal(0, 0.5, n)).astype(np.float32)
-    frames = np.full((n, 64, 64, 3), 90, np.uint8)
+    return FrameSet(
+        frames=draw_road(lane, distance),
+        episode=np.arange(n) // 8,
+        labels={"speed": speed, "lane": lane, "leader_distance": distance},
+    )
+
+
+def draw_road(lane: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """``[N, 64, 64, 3]`` frames: grey road, lane markings, the ego and its leader."""
+    frames = np.full((len(lane), 64, 64, 3), 90, np.uint8)
     frames[:, [21, 42], :, :] = 230  # lane markings
-    for i in range(n):
+    for i in range(len(lane)):
         row = 4 + 21 * lane[i]
         frames[i, row : row + 12, 8:18] = (220, 30, 30)
         col = 18 + int(distance[i])
         frames[i, row : row + 12, col : col + 10] = (30, 30, 220)
-    return FrameSet(
-        frames=frames,
-        episode=np.arange(n) // 8,
-        labels={"speed": speed, "lane": lane, "leader_distance": distance},
-    )
+    return frames
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +70,8 @@ def run(tmp_path_factory):
         head_steps=STEPS,
         checkpoint_every=STEPS // 2,
         resume=False,
+        mlp_probe=False,  # tests/encoder/test_mlp_probe.py covers it (9 fits cost seconds here)
+        ablation_bundles=True,
     )
     bundle = pretrain_encoder(cfg)
     return cfg, bundle
@@ -99,11 +114,14 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     ):
         assert np.isfinite([scores["speed_r2"], scores["leader_distance_r2"]]).all()
         assert 0.0 <= scores["lane_accuracy"] <= 1.0
+    assert "mlp" not in probe["trained"]  # mlp_probe=False
+    assert "| trained encoder |" in (out / "probe.md").read_text()
     meta = json.loads((out / "meta.json").read_text())
     assert meta["frames"]["train"] + meta["frames"]["held_out"] == 96
     encoder = load_bundle(bundle)
     assert encoder.embed_dim == 2 * 2 * 16
     assert encoder.metadata["probe"] == probe
+    assert encoder.metadata["variant"] == "trained"
     # embed_many pads to the probe's chunk size: reuses the probe's compiled embed.
     assert encoder.clip_frames == cfg.clip_frames == 2  # the default: (o_{t-1}, o_t) clips
     embeddings = encoder.embed_many(fake_road_frames(3, seed=1).clips(encoder.clip_frames))
@@ -118,6 +136,54 @@ def test_pretrain_encoder__writes_bundle_curves_metrics_probe(run):
     np.testing.assert_allclose(
         embeddings, (raw - encoder.embed_norm["mean"]) / encoder.embed_norm["std"], atol=1e-4
     )
+
+
+def _train_clips(cfg) -> np.ndarray:
+    """The run's training split's encoder inputs (what its embedding statistics saw)."""
+    train, _ = load_frame_dir(cfg.frame_dir).split_episodes(cfg.holdout_fraction, cfg.seed)
+    return train.clips(cfg.clip_frames)
+
+
+def test_pretrain_encoder__ablation_bundles_load_with_their_own_statistics(run):
+    cfg, _ = run
+    bundles = {v: load_bundle(cfg.out_dir / name) for v, name in ablation.VARIANT_DIRS.items()}
+    assert {v: ablation.bundle_variant(b) for v, b in bundles.items()} == {
+        v: v for v in ablation.VARIANT_DIRS
+    }
+    trained, random, random_head = (bundles[v] for v in ("trained", "random", "random_head"))
+    clips = _train_clips(cfg)
+
+    def same(a, b) -> bool:
+        leaves = jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.all(x == y)), a, b))
+        return all(leaves)
+
+    # random_head: the trained backbone, the random bundle's head; random: nothing trained.
+    assert same(random_head.params["backbone"], trained.params["backbone"])
+    assert same(random_head.params["head"], random.params["head"])
+    assert not same(random_head.params["head"], trained.params["head"])
+    assert not same(random.params["backbone"], trained.params["backbone"])
+    for variant, encoder in bundles.items():
+        assert (encoder.embed_dim, encoder.clip_frames) == (trained.embed_dim, trained.clip_frames)
+        # Each standardises its own embeddings of the training frames to mean 0, std 1.
+        x = encoder.embed_many(clips)
+        assert float(np.abs(x.mean(axis=0)).max()) < 1e-3, variant
+        assert float(np.median(x.std(axis=0))) == pytest.approx(1.0, abs=1e-3), variant
+    # ... which the trained bundle's statistics would not do for a random encoder.
+    raw = random.with_embed_norm(None).embed_many(clips)
+    with_trained = (raw - trained.embed_norm["mean"]) / trained.embed_norm["std"]
+    assert float(np.abs(with_trained.mean(axis=0)).max()) > 1.0
+
+
+def test_write_ablation_bundles__from_the_run_directory_match_the_pipelines(run, tmp_path):
+    cfg, _ = run
+    paths = ablation.write_ablation_bundles(cfg.out_dir, out_dir=tmp_path)
+    assert paths["random_head"] == tmp_path / "bundle_random_head"
+    for variant in ("random", "random_head"):
+        written = load_bundle(cfg.out_dir / ablation.VARIANT_DIRS[variant])
+        derived = load_bundle(tmp_path / ablation.VARIANT_DIRS[variant])
+        chex.assert_trees_all_equal(derived.params, written.params)
+        chex.assert_trees_all_equal(derived.embed_norm, written.embed_norm)
+        assert derived.metadata == written.metadata
 
 
 def test_pretrain_encoder__both_stage_losses_fall(run):
@@ -149,6 +215,47 @@ def test_pretrain_encoder__resume_skips_finished_stages(run):
     bundle = pretrain_encoder(dataclasses.replace(cfg, resume=True, probe=False))
     assert (cfg.out_dir / "metrics.jsonl").read_text() == before  # no step re-run
     assert load_bundle(bundle).embed_dim == 64
+
+
+def test_pretrain_encoder__next_frame_head_learns_and_records_its_objective(tmp_path):
+    # Drives in time: the leader closes in 2 px a frame in a fixed lane, episodes of 8 frames,
+    # so o_{t+1} is predictable from o_t. Random frozen backbone (no pretraining): seconds.
+    episode = np.arange(48) // 8
+    lane = np.random.default_rng(1).integers(0, 3, 6)[episode].astype(np.int32)
+    distance = (30.0 - 2.0 * (np.arange(48) % 8) + 2.0 * episode).astype(np.float32)
+    FrameSet(frames=draw_road(lane, distance), episode=episode).save(tmp_path / "f" / "d.npz")
+    steps = 12
+    cfg = dataclasses.replace(
+        PRESETS["debug"],
+        frame_dir=tmp_path / "f",
+        out_dir=tmp_path / "run",
+        backbone_steps=0,
+        head_steps=steps,
+        head_objective="next",
+        probe=False,
+        checkpoint_every=steps,
+        resume=False,
+    )
+    bundle = load_bundle(pretrain_encoder(cfg))
+    rows = _rows(cfg.out_dir, "head")
+    assert len(rows) == steps
+    # By a margin: with the learner broken (zero updates) batch noise alone moves it < 0.2 %.
+    for key in ("loss/total", "loss/align"):
+        curve = [r[key] for r in rows]
+        assert np.mean(curve[-3:]) < 0.95 * np.mean(curve[:3]), key
+    assert bundle.metadata["head_objective"] == "next"
+    assert json.loads((cfg.out_dir / "config.json").read_text())["head_objective"] == "next"
+    # The agent's side is unchanged: one embedding of o_t per clip (o_{t-1}, o_t).
+    embeddings = bundle.embed_many(fake_road_frames(3, seed=1).clips(bundle.clip_frames))
+    assert embeddings.shape == (3, 2 * 2 * 16) and np.isfinite(embeddings).all()
+    # A HanoiWorld run reading this bundle must say so (a silent mismatch is refused).
+    from hanoiworld_jax.training import TrainConfig
+
+    path = cfg.out_dir / "bundle"
+    with pytest.raises(ValueError, match="trained with head objective 'next'"):
+        TrainConfig(preset="debug", encoder=path)
+    run = TrainConfig(preset="debug", encoder=path, encoder_head_objective="next")
+    assert run.agent_name == "hanoiworld-next"
 
 
 def test_head_loss__falls_on_a_fixed_batch():

@@ -1,4 +1,5 @@
-"""User L_encoder terms on the head stage: extra and replacement terms, metrics and errors."""
+"""The head stage's losses: user L_encoder terms (extra, replacement, errors) and the "next"
+objective's target."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import numpy as np
 import pytest
 
 from hanoiworld_jax.encoder.config import DEBUG_BACKBONE, HeadConfig, HeadTrainConfig
+from hanoiworld_jax.encoder.embed import preprocess_frames
 from hanoiworld_jax.encoder.masking import random_patch_mask
 from hanoiworld_jax.encoder.steps import head_loss, make_head_step, scatter_tokens
 from hanoiworld_jax.losses import LossTerm
-from hanoiworld_jax.losses.jepa import EncoderLossInputs, EncoderLossScales
-from hanoiworld_jax.nets.jepa_head import JEPAHead, init_teacher
+from hanoiworld_jax.losses.jepa import EncoderLossInputs, EncoderLossScales, variance_loss
+from hanoiworld_jax.nets.jepa_head import JEPAHead, init_teacher, teacher_tokens
 from hanoiworld_jax.vjepa2.model import VisionTransformer
 
 HEAD = HeadConfig(features=8, hidden=8, pool_grid=(2, 2))
@@ -110,3 +112,39 @@ def test_make_head_step__runs_user_terms_and_logs_them():
 def test_make_head_step__bad_terms_are_errors_at_build_time(losses, match):
     with pytest.raises(ValueError, match=match):
         make_head_step(DEBUG_BACKBONE, HEAD, HeadTrainConfig(steps=2), 64, losses=losses)
+
+
+def test_make_head_step__next_objective_targets_the_teachers_tokens_of_the_next_frame():
+    train = HeadTrainConfig(steps=2, batch_size=2, objective="next")
+    init, step = make_head_step(DEBUG_BACKBONE, HEAD, train, 64)
+    key_backbone, key_head = jax.random.split(jax.random.key(0))
+    backbone = VisionTransformer(DEBUG_BACKBONE)
+    backbone_params = jax.jit(backbone.init)(key_backbone, jnp.zeros((1, 1, 64, 64, 3)))["params"]
+    rng = np.random.default_rng(0)
+    now, following = rng.integers(0, 256, (2, 2, 64, 64, 3), dtype=np.uint8)
+    state = init(key_head)
+    _, metrics = jax.jit(step)(state, backbone_params, (now, following), jax.random.key(1))
+
+    @jax.jit
+    def by_hand(params, teacher):
+        def tokens(frames):
+            return backbone.apply({"params": backbone_params}, preprocess_frames(frames, 64))
+
+        # The student's prediction is the agent's embedding path on o_t: no mask token.
+        prediction = HEAD.module().apply({"params": params}, tokens(now), GRID, method="embed")
+        prediction = prediction.reshape(2, 64, -1)
+        l1 = [
+            jnp.mean(jnp.abs(prediction - teacher_tokens(teacher, tokens(x), HEAD.features)))
+            for x in (following, now)
+        ]
+        return l1, variance_loss(prediction)
+
+    (l1_next, l1_same), var = by_hand(state.params, state.teacher)
+    np.testing.assert_allclose(metrics["loss/align"], l1_next, rtol=1e-5)
+    assert abs(float(l1_next) - float(l1_same)) > 1e-3  # o_t's own tokens would not match
+    np.testing.assert_allclose(metrics["loss/var"], var, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"'next' steps take a pair \(frames_t, frames_t\+1\)"):
+        step(state, backbone_params, now, jax.random.key(1))
+    _, masked_step = make_head_step(DEBUG_BACKBONE, HEAD, HeadTrainConfig(steps=2), 64)
+    with pytest.raises(ValueError, match="'masked' steps take one array"):
+        masked_step(state, backbone_params, (now, following), jax.random.key(1))
