@@ -50,11 +50,13 @@ import os
 import shutil
 import time
 import traceback
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
+
+from hanoiworld_jax.floors import time_to_floor
 
 FAST_TASKS = ("highway-fast", "merge-fast", "roundabout-fast")
 PHASES = ("collect", "train", "sample", "checkpoint", "eval")
@@ -65,110 +67,6 @@ ENCODER_FILE = "encoder_stage.json"
 """Written into ``<root>/<task>_seed<s>/`` when its encoder stage has finished."""
 RUN_DIR = "run"
 """The training run directory inside ``<root>/<task>_seed<s>/``."""
-
-
-# ------------------------------------------------------------------------ the pure function
-
-
-def _int(value: Any) -> int | None:
-    return None if value is None else int(value)
-
-
-def _number(value: Any) -> float | None:
-    if value is None:
-        return None
-    value = float(value)
-    return value if math.isfinite(value) else None
-
-
-def _meets(record: dict[str, Any], bar: Any) -> bool:
-    collision, reward = _number(record.get("collision_rate")), _number(record.get("reward_paper"))
-    if collision is None or reward is None:
-        return False
-    return collision <= bar.collision_rate and reward >= bar.reward_paper
-
-
-def _gaps(record: dict[str, Any], bar: Any) -> tuple[float | None, float | None]:
-    """(collision rate above the bar's, paper reward below the bar's), 0 where met."""
-    collision, reward = _number(record.get("collision_rate")), _number(record.get("reward_paper"))
-    collision_gap = None if collision is None else max(0.0, collision - bar.collision_rate)
-    reward_gap = None if reward is None else max(0.0, bar.reward_paper - reward)
-    return collision_gap, reward_gap
-
-
-def _point(prefix: str, record: dict[str, Any] | None, bar: Any) -> dict[str, Any]:
-    if record is None:
-        keys = ("update", "env_steps", "wall_s", "collision_rate", "reward_paper")
-        return {f"{prefix}_{k}": None for k in (*keys, "collision_gap", "reward_gap")}
-    collision_gap, reward_gap = _gaps(record, bar)
-    return {
-        f"{prefix}_update": _int(record.get("updates")),
-        f"{prefix}_env_steps": _int(record.get("step")),
-        f"{prefix}_wall_s": record.get("wall_s"),
-        f"{prefix}_collision_rate": _number(record.get("collision_rate")),
-        f"{prefix}_reward_paper": _number(record.get("reward_paper")),
-        f"{prefix}_collision_gap": collision_gap,
-        f"{prefix}_reward_gap": reward_gap,
-    }
-
-
-def _closeness(record: dict[str, Any]) -> tuple[float, float]:
-    """Ordering key of "closest to the bar" (bigger is closer): lowest collision rate, then
-    highest paper reward (the collision rate is the bar's hard half)."""
-    collision, reward = _number(record.get("collision_rate")), _number(record.get("reward_paper"))
-    return (
-        -collision if collision is not None else -math.inf,
-        reward if reward is not None else -math.inf,
-    )
-
-
-def time_to_floor(curve_records: Iterable[dict[str, Any]], bar: Any) -> dict[str, Any]:
-    """When a learning curve first meets the bar and holds it at the next evaluation.
-
-    Args:
-        curve_records: the run's ``kind: "eval"`` records (``read_metrics(..., kind="eval")``):
-            ``updates``, ``step`` (env steps), ``collision_rate``, ``reward_paper`` and
-            optionally ``wall_s`` (seconds since the run's start, added by the caller). Sorted
-            by ``updates`` here; of two records of one update the later is kept. A record
-            whose collision rate or paper reward is missing or not finite does not meet the
-            bar.
-        bar: a :class:`hanoiworld_jax.floors.FloorBar` (anything with ``collision_rate``, the
-            most allowed, and ``reward_paper``, the least).
-
-    Returns:
-        ``reached``; ``update_to_floor``, ``env_steps_to_floor``, ``wall_s_to_floor``: those of
-        the first evaluation i that meets the bar (collision rate <= bar.collision_rate and
-        paper reward >= bar.reward_paper) and whose next evaluation i + 1 meets it too (all
-        None when no such i: met once then lost, met at the last evaluation only, or never);
-        ``evaluations`` and ``evaluations_met`` (counts) and ``first_met_update`` (the first
-        single evaluation that met it, held or not); ``final_*``: the last evaluation's
-        update, env steps, wall_s, collision rate, paper reward and its gaps to the bar
-        (``collision_gap`` = max(0, collision rate - bar), ``reward_gap`` = max(0, bar -
-        reward): 0 where that half is met); ``best_*``: the same for the evaluation closest to
-        the bar (lowest collision rate, then highest paper reward).
-    """
-    by_update: dict[int, dict[str, Any]] = {}
-    for record in curve_records:
-        by_update[int(record["updates"])] = record
-    records = [by_update[u] for u in sorted(by_update)]
-    met = [_meets(r, bar) for r in records]
-    floor = next(
-        (records[i] for i in range(len(records) - 1) if met[i] and met[i + 1]),
-        None,
-    )
-    first_met = next((r for r, m in zip(records, met, strict=True) if m), None)
-    best = max(records, key=_closeness) if records else None
-    return {
-        "reached": floor is not None,
-        "update_to_floor": None if floor is None else _int(floor.get("updates")),
-        "env_steps_to_floor": None if floor is None else _int(floor.get("step")),
-        "wall_s_to_floor": None if floor is None else floor.get("wall_s"),
-        "evaluations": len(records),
-        "evaluations_met": int(sum(met)),
-        "first_met_update": None if first_met is None else _int(first_met.get("updates")),
-        **_point("final", records[-1] if records else None, bar),
-        **_point("best", best, bar),
-    }
 
 
 # ---------------------------------------------------------------------- splitting wall time

@@ -14,6 +14,11 @@ episodes per seed),
 ratio 256, world model lr 3e-4; 3 seeds; 50 episodes), ``paper`` (highway, merge, roundabout;
 paper sizes; 100k env steps for DreamerV3 and VQ-VAE, 5000 for HanoiWorld; 100 evaluation
 episodes; meant for a GPU), ``smoke`` (a minute).
+The encoder ablation (HanoiWorld on the trained encoder, a random one, the trained backbone
+with a random head and the predictive head; DreamerV3 on pixels; the kinematics control):
+
+    python experiments/paper_grid.py --budget quick --agents ablation --out runs/grid_ablation
+
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
 kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
 ``--backend ray`` runs each (agent, task, seed) as a Ray task (the optional extra ``.[ray]``) on a
@@ -36,7 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--budget", choices=sorted(grid.BUDGETS), default="cpu")
     parser.add_argument("--out", type=Path, default=None, help="default runs/grid_<budget>")
-    parser.add_argument("--agents", default=",".join(grid.AGENTS), help="comma-separated")
+    parser.add_argument(
+        "--agents",
+        default=",".join(grid.AGENTS),
+        help="comma-separated rows of hanoiworld_jax.grid.VARIANTS (the paper's agents, and "
+        "hanoiworld-random, hanoiworld-random-head, hanoiworld-next, kinematics), or "
+        "'ablation' for the encoder ablation's rows: " + ",".join(grid.ABLATION),
+    )
     parser.add_argument(
         "--jobs",
         type=int,
@@ -68,9 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--floors", type=Path, default=Path("docs/floors/floors.json"))
     args = parser.parse_args(argv)
     agents = [a for a in args.agents.split(",") if a]
-    unknown = [a for a in agents if a not in grid.AGENTS]
+    if agents == ["ablation"]:
+        agents = list(grid.ABLATION)
+    unknown = [a for a in agents if a not in grid.VARIANTS]
     if unknown:
-        parser.error(f"unknown agents {unknown}; choose from {list(grid.AGENTS)}")
+        parser.error(f"unknown agents {unknown}; choose from {list(grid.VARIANTS)} or ablation")
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
     if args.cpus_per_run < 1:
@@ -78,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.backend != "ray" and (args.ray_address is not None or args.cpus_per_run != 1):
         parser.error("--ray-address and --cpus-per-run need --backend ray")
     out = args.out or Path("runs") / f"grid_{args.budget}"
+    if args.report_only and not out.is_dir():
+        parser.error(f"--report-only: no grid directory {out} (pass the --out of a grid run)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     failed = 0
     if not args.report_only:

@@ -48,6 +48,86 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 AGENTS = ("hanoiworld", "dreamerv3", "vqvae")
+"""The paper's three agents (the default rows)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """What one row of a grid trains: an agent, what it observes and (HanoiWorld) its frozen
+    encoder."""
+
+    agent: str
+    """``TrainConfig.agent``."""
+    obs: str = "frames"
+    """``TrainConfig.obs``: frames, or the kinematics control's state features."""
+    encoder: str | None = None
+    """HanoiWorld's encoder bundle of the task's encoder stage: "trained" (``bundle/``),
+    "random" (random backbone and head) or "random_head" (the trained backbone, a random head;
+    :mod:`hanoiworld_jax.encoder.ablation`); None for agents without one."""
+    head_objective: str = "masked"
+    """``TrainConfig.encoder_head_objective``: the encoder stage's head objective."""
+    what: str = ""
+    """One line for the report."""
+
+
+VARIANTS: dict[str, Variant] = {
+    "hanoiworld": Variant("hanoiworld", encoder="trained", what="the trained encoder bundle"),
+    "dreamerv3": Variant("dreamerv3", what="DreamerV3 on pixels"),
+    "vqvae": Variant("vqvae", what="VQ-VAE + ConvLSTM + PPO"),
+    "hanoiworld-random": Variant(
+        "hanoiworld",
+        encoder="random",
+        what="a randomly initialised frozen encoder (backbone and head) of the same architecture",
+    ),  # fmt: skip
+    "hanoiworld-random-head": Variant(
+        "hanoiworld", encoder="random_head", what="the trained backbone with a random head"
+    ),
+    "hanoiworld-next": Variant(
+        "hanoiworld",
+        encoder="trained",
+        head_objective="next",
+        what="the predictive head (o_t -> the teacher's tokens of o_t+1; not the paper's)",
+    ),  # fmt: skip
+    "kinematics": Variant(
+        "dreamerv3",
+        obs="kinematics",
+        what="the state-observation control (Kinematics features, no frames)",
+    ),  # fmt: skip
+}
+"""Every row a grid can train, by name (``--agents``): the paper's agents and the encoder
+ablation's variants."""
+
+ABLATION = (
+    "hanoiworld",
+    "hanoiworld-random",
+    "hanoiworld-random-head",
+    "hanoiworld-next",
+    "dreamerv3",
+    "kinematics",
+)
+"""The agent-level encoder ablation (issue 14): does the same RSSM + actor-critic learn better
+on the trained encoder's embedding than on a random encoder's, on pixels or on the state?"""
+
+
+def encoder_jobs(specs: Sequence[RunSpec]) -> dict[tuple[str, str], tuple[str, ...]]:
+    """The encoder stages the HanoiWorld cells need: (task, head objective) -> the bundle
+    variants of that stage they read. One job per stage, so that a stage is never trained twice
+    at once (its ablation bundles derive from its run directory)."""
+    jobs: dict[tuple[str, str], set[str]] = {}
+    for spec in specs:
+        variant = VARIANTS[spec.agent]
+        if variant.encoder is not None:
+            jobs.setdefault((spec.task, variant.head_objective), set()).add(variant.encoder)
+    return {key: tuple(sorted(v)) for key, v in sorted(jobs.items())}
+
+
+def pick_bundle(spec: RunSpec, encoder: dict[str, str] | str | None) -> str | None:
+    """A cell's bundle path from its encoder job's result ({variant: path}), or None."""
+    variant = VARIANTS[spec.agent]
+    if variant.encoder is None or encoder is None:
+        return None
+    return encoder if isinstance(encoder, str) else encoder[variant.encoder]
+
 
 PAPER_TASKS = {"highway": "highway-v0", "merge": "merge-v0", "roundabout": "roundabout-v0"}
 """Our task name -> the paper's column."""
@@ -159,8 +239,11 @@ def train_config(spec: RunSpec, budget: Budget, out: Path, encoder: Path | None 
     from hanoiworld_jax.training import TrainConfig
 
     run_dir = spec.run_dir(out)
+    variant = VARIANTS[spec.agent]
     return TrainConfig(
-        agent=spec.agent,  # type: ignore[arg-type]
+        agent=variant.agent,  # type: ignore[arg-type]
+        obs=variant.obs,  # type: ignore[arg-type]
+        encoder_head_objective=variant.head_objective,  # type: ignore[arg-type]
         task=spec.task,
         preset=budget.preset,  # type: ignore[arg-type]
         seed=spec.seed,
@@ -179,8 +262,12 @@ def is_done(spec: RunSpec, out: Path) -> bool:
     return (spec.run_dir(out) / "eval" / "summary.json").exists()
 
 
-def _run_one(spec: RunSpec, budget: Budget, out: str, encoder: str | None) -> dict[str, Any]:
-    """Worker: one training run; returns a status record (never raises)."""
+def _run_one(
+    spec: RunSpec, budget: Budget, out: str, encoder: dict[str, str] | str | None
+) -> dict[str, Any]:
+    """Worker: one training run; returns a status record (never raises). ``encoder``: the
+    cell's encoder job's ``{variant: path}`` (or the bundle path itself)."""
+    encoder = pick_bundle(spec, encoder)
     from hanoiworld_jax.runlock import RunLock, RunLockedError
     from hanoiworld_jax.training import train
 
@@ -211,14 +298,34 @@ def _run_one(spec: RunSpec, budget: Budget, out: str, encoder: str | None) -> di
     return {**dataclasses.asdict(spec), **status, "wall_s": time.perf_counter() - start}
 
 
-def _encoder_for(task: str, budget: Budget) -> str:
-    """Worker: the HanoiWorld encoder bundle of a task (trained once, seed 0, cached)."""
+def _encoder_for(
+    task: str,
+    budget: Budget,
+    head_objective: str = "masked",
+    variants: Sequence[str] = ("trained",),
+) -> dict[str, str]:
+    """Worker: a task's HanoiWorld encoder stage (trained once, seed 0, cached) and the bundles
+    the cells read: ``{"trained": path}``, with the ablation bundles derived from the stage's
+    run directory when ``variants`` asks for them (:mod:`hanoiworld_jax.encoder.ablation`)."""
     from hanoiworld_jax.training import TrainConfig, resolve_encoder
 
-    cfg = TrainConfig(agent="hanoiworld", task=task, preset=budget.preset, seed=0, progress=False)  # type: ignore[arg-type]
+    cfg = TrainConfig(
+        agent="hanoiworld", task=task, preset=budget.preset, seed=0, progress=False,  # type: ignore[arg-type]
+        encoder_head_objective=head_objective,  # type: ignore[arg-type]
+    )  # fmt: skip
     # Absolute: the bundle is cached under this worker's working directory, which need not be
     # the one of the worker that trains the runs (another node of a Ray cluster).
-    return str(resolve_encoder(cfg).resolve())
+    trained = resolve_encoder(cfg).resolve()
+    bundles = {"trained": str(trained)}
+    wanted = [v for v in variants if v != "trained"]
+    if wanted:
+        from hanoiworld_jax.encoder.ablation import write_ablation_bundles
+
+        paths = {v: trained.parent / f"bundle_{v}" for v in wanted}
+        if not all((path / "bundle.json").exists() for path in paths.values()):
+            paths = write_ablation_bundles(trained.parent)
+        bundles.update({v: str(Path(paths[v]).resolve()) for v in wanted})
+    return bundles
 
 
 BACKENDS = ("process", "ray")
@@ -237,11 +344,11 @@ def plan_grid(
         ValueError: an agent not in :data:`AGENTS`.
     """
     for agent in agents:
-        if agent not in AGENTS:
-            raise ValueError(f"unknown agent {agent!r}; choose from {AGENTS}")
+        if agent not in VARIANTS:
+            raise ValueError(f"unknown agent {agent!r}; choose from {tuple(VARIANTS)}")
     specs = [
         RunSpec(agent, task, seed)
-        for agent in sorted(agents, key=lambda a: _AGENT_ORDER[a])
+        for agent in sorted(agents, key=lambda a: _AGENT_ORDER[VARIANTS[a].agent])
         for task in budget.tasks
         for seed in budget.seeds
     ]
@@ -272,7 +379,7 @@ def run_grid(
     agents: Sequence[str] = AGENTS,
     jobs: int = 2,
     run_fn: Callable[..., dict[str, Any]] = _run_one,
-    encoder_fn: Callable[[str, Budget], str] = _encoder_for,
+    encoder_fn: Callable[..., dict[str, str]] = _encoder_for,
     backend: str = "process",
     ray_address: str | None = None,
     cpus_per_run: int = 1,
@@ -325,18 +432,25 @@ def run_grid(
     records: list[dict[str, Any]] = []
     context = get_context("spawn")  # fresh interpreters: JAX state is not fork-safe
     with ProcessPoolExecutor(jobs, mp_context=context) as pool:
-        encoders: dict[str, str] = {}
-        hanoi_tasks = sorted({s.task for s in todo if s.agent == "hanoiworld"})
-        enc_futures = {t: pool.submit(encoder_fn, t, budget) for t in hanoi_tasks}
+        jobs_needed = encoder_jobs(todo)
+        enc_futures = {
+            key: pool.submit(encoder_fn, key[0], budget, key[1], variants)
+            for key, variants in jobs_needed.items()
+        }
+        has_encoder = [s for s in todo if VARIANTS[s.agent].encoder is not None]
         futures = [
-            pool.submit(run_fn, s, budget, str(out), None) for s in todo if s.agent != "hanoiworld"
+            pool.submit(run_fn, s, budget, str(out), None) for s in todo if s not in has_encoder
         ]
-        for task, future in enc_futures.items():
-            encoders[task] = future.result()
+        encoders = {key: future.result() for key, future in enc_futures.items()}
         futures += [
-            pool.submit(run_fn, s, budget, str(out), encoders[s.task])
-            for s in todo
-            if s.agent == "hanoiworld"
+            pool.submit(
+                run_fn,
+                s,
+                budget,
+                str(out),
+                pick_bundle(s, encoders[s.task, VARIANTS[s.agent].head_objective]),
+            )  # fmt: skip
+            for s in has_encoder
         ]
         for future in futures:
             record = future.result()
@@ -483,7 +597,7 @@ def markdown_tables(
                 ]
                 rows.append(f"| floor: {policy} | " + " | ".join(cells) + " |")
         if metric in PUBLISHED:
-            for agent in agents:
+            for agent in (a for a in agents if a in PUBLISHED[metric]):
                 pub = PUBLISHED[metric][agent]
                 cells = []
                 for t in budget.tasks:
@@ -568,6 +682,99 @@ def learning_curves(
     return path
 
 
+def _curve_records(run_dir: Path) -> list[dict[str, Any]]:
+    """A run's learning-curve records (``kind: "eval"``, one per evaluation during training)."""
+    metrics = run_dir / "metrics.jsonl"
+    if not metrics.exists():
+        return []
+    return [r for r in _read_jsonl(metrics) if r.get("kind") == "eval"]
+
+
+def heldout_curves(
+    budget: Budget, out: Path, path: Path, agents: Sequence[str] = AGENTS
+) -> Path | None:
+    """The held-out learning curves: per task, paper reward (top) and collision rate (bottom)
+    of the greedy evaluations during training against env steps, one line per agent (the mean
+    over seeds at each evaluation), band = min..max over seeds, the bar dotted. None when no
+    run has curve records."""
+    from hanoiworld_jax.floors import floor_bar
+    from hanoiworld_jax.report import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        2, len(budget.tasks), figsize=(5.0 * len(budget.tasks), 6.4), squeeze=False, sharex="col"
+    )
+    drawn = False
+    for col, task in enumerate(budget.tasks):
+        top, bottom = axes[0, col], axes[1, col]
+        for index, agent in enumerate(agents):
+            per_seed = [_curve_records(RunSpec(agent, task, s).run_dir(out)) for s in budget.seeds]
+            per_seed = [c for c in per_seed if c]
+            if not per_seed:
+                continue
+            drawn = True
+            points = min(len(c) for c in per_seed)  # the evaluations every seed has made
+            steps = np.mean([[r["step"] for r in c[:points]] for c in per_seed], axis=0)
+            for ax, key in ((top, "reward_paper"), (bottom, "collision_rate")):
+                values = np.asarray([[r[key] for r in c[:points]] for c in per_seed], float)
+                label = f"{agent} ({len(per_seed)} seeds)" if ax is top else None
+                ax.plot(steps, values.mean(0), marker=".", lw=1.6, color=f"C{index}", label=label)
+                ax.fill_between(steps, values.min(0), values.max(0), color=f"C{index}", alpha=0.15)
+        bar = floor_bar(task)
+        if bar is not None:
+            top.axhline(bar.reward_paper, color="k", ls=":", lw=1, label="bar")
+            bottom.axhline(bar.collision_rate, color="k", ls=":", lw=1)
+        top.set_title(task)
+        top.set_ylabel("held-out paper reward")
+        bottom.set_ylabel("held-out collision rate")
+        bottom.set_xlabel("env steps")
+        bottom.set_ylim(-0.05, 1.05)
+        top.legend(fontsize=7)
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+    if drawn:
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path if drawn else None
+
+
+def steps_to_bar_table(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -> str:
+    """Sample efficiency as Markdown: per agent and task, each seed's env steps at which the
+    held-out curve first met the learning bar and held it at the next evaluation
+    (:func:`hanoiworld_jax.floors.time_to_floor`), or "not reached" with the closest point."""
+    from hanoiworld_jax.floors import floor_bar, time_to_floor
+
+    header = "| agent | " + " | ".join(budget.tasks) + " |\n|---|" + "---|" * len(budget.tasks)
+    rows = [
+        "**Env steps to the learning bar** (per seed: the first evaluation during training that "
+        "meets it and whose next evaluation meets it too; else the closest point's collision "
+        "rate / paper reward)",
+        "",
+        header,
+    ]
+    for agent in agents:
+        cells, any_run = [], False
+        for task in budget.tasks:
+            bar, seeds = floor_bar(task), []
+            for seed in budget.seeds:
+                curve = _curve_records(RunSpec(agent, task, seed).run_dir(out))
+                if not curve or bar is None:
+                    continue
+                any_run = True
+                found = time_to_floor(curve, bar)
+                seeds.append(
+                    f"s{seed} {found['env_steps_to_floor']}"
+                    if found["reached"]
+                    else f"s{seed} not reached ({found['best_collision_rate']:.2f} / "
+                    f"{found['best_reward_paper']:.1f})"
+                )
+            cells.append("; ".join(seeds) if seeds else "–")
+        if any_run:
+            rows.append(f"| {agent} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def write_report(
     budget_name: str,
     out: Path,
@@ -582,6 +789,7 @@ def write_report(
     results = collect_results(budget, out, agents)
     floors = load_floors(floors_path, budget.tasks)
     learning_curves(budget, out, out / "learning_curves.png", agents)
+    heldout = heldout_curves(budget, out, out / "heldout_curves.png", agents)
     wall = {}
     for agent in agents:
         for task in budget.tasks:
@@ -618,9 +826,20 @@ def write_report(
         )
         + ".",
         "",
-        "Learning curves: `learning_curves.png`.",
+        steps_to_bar_table(budget, out, agents),
+        "",
+        "Learning curves: `learning_curves.png` (training episodes)"
+        + (
+            ", `heldout_curves.png` (held-out greedy evaluations during training)"
+            if heldout
+            else ""
+        )
+        + ".",
         "",
     ]
+    variants = [a for a in agents if a not in AGENTS]
+    if variants:
+        lines += ["Rows: " + "; ".join(f"`{a}`: {VARIANTS[a].what}" for a in agents) + ".", ""]
     (out / "results.json").write_text(
         json.dumps({"budget": budget_name, "results": results}, indent=1)
     )

@@ -232,7 +232,7 @@ def _curve(*points):
 
 
 def test_time_to_floor__needs_the_next_evaluation_to_meet_the_bar_too():
-    from benchmarks.bench_time_to_floor import time_to_floor
+    from hanoiworld_jax.floors import time_to_floor
     from hanoiworld_jax.floors import FloorBar
 
     bar = FloorBar("t", "p", reward_paper=80.0)  # collision rate <= 0.05, reward >= 80
@@ -258,7 +258,7 @@ def test_time_to_floor__needs_the_next_evaluation_to_meet_the_bar_too():
 
 
 def test_time_to_floor__never_met_reports_how_far():
-    from benchmarks.bench_time_to_floor import time_to_floor
+    from hanoiworld_jax.floors import time_to_floor
     from hanoiworld_jax.floors import FloorBar
 
     bar = FloorBar("t", "p", reward_paper=80.0)

@@ -34,12 +34,13 @@ def fake_run(spec, budget, out, encoder):
     (run_dir / "metrics.jsonl").write_text("\n".join(map(json.dumps, metrics)) + "\n")
     (run_dir / "timings.json").write_text(json.dumps({"collect": 1.0, "train": 2.0}))
     assert (encoder is not None) == (spec.agent == "hanoiworld")
+    assert grid.pick_bundle(spec, encoder) in (None, f"/encoders/{spec.task}")
     return {**vars(spec), "ok": spec.task != "merge-fast" or spec.agent != "vqvae", "error": "x",
             "wall_s": 0.0}  # fmt: skip
 
 
-def fake_encoder(task, budget):
-    return f"/encoders/{task}"
+def fake_encoder(task, budget, head_objective="masked", variants=("trained",)):
+    return {v: f"/encoders/{task}" + ("" if v == "trained" else f"/{v}") for v in variants}
 
 
 def test_run_grid__runs_every_cell_once_and_skips_finished(tmp_path):
@@ -176,3 +177,63 @@ def test_collect_results__selected_checkpoints_have_their_own_rows_and_bar(tmp_p
     table = grid.markdown_tables(grid.collect_results(BUDGET, tmp_path), BUDGET)
     assert "| hanoiworld (selected) | **met** (seeds 0/1; bar 81.84) | – |" in table
     assert "| dreamerv3 | not met (seeds 0/1; bar 81.84) | not met" in table
+
+
+def bundle_run(spec, budget, out, encoder):
+    """A stand-in run that reports the bundle it would train on (module-level: spawned)."""
+    return {**vars(spec), "ok": True, "wall_s": 0.0, "bundle": grid.pick_bundle(spec, encoder)}
+
+
+def test_ablation_variants__one_encoder_job_per_stage_and_each_row_its_bundle(tmp_path):
+    """The encoder ablation's rows: each HanoiWorld variant reads its own bundle of one encoder
+    stage per (task, head objective), and every row trains the agent it names."""
+    budget = dataclasses.replace(BUDGET, tasks=("highway-fast",), seeds=(0,))
+    assert grid.encoder_jobs([grid.RunSpec(a, "highway-fast", 0) for a in grid.ABLATION]) == {
+        ("highway-fast", "masked"): ("random", "random_head", "trained"),
+        ("highway-fast", "next"): ("trained",),
+    }
+    records = grid.run_grid(
+        budget, tmp_path, agents=grid.ABLATION, jobs=1, run_fn=bundle_run, encoder_fn=fake_encoder
+    )
+    assert {r["agent"]: r["bundle"] for r in records} == {
+        "dreamerv3": None,
+        "kinematics": None,
+        "hanoiworld": "/encoders/highway-fast",
+        "hanoiworld-random": "/encoders/highway-fast/random",
+        "hanoiworld-random-head": "/encoders/highway-fast/random_head",
+        "hanoiworld-next": "/encoders/highway-fast",  # the "next" stage's trained bundle
+    }
+    configs = {
+        a: grid.train_config(grid.RunSpec(a, "merge-fast", 0), grid.BUDGETS["quick"], tmp_path)
+        for a in ("kinematics", "hanoiworld-next", "hanoiworld-random")
+    }
+    assert (configs["kinematics"].agent, configs["kinematics"].obs) == ("dreamerv3", "kinematics")
+    assert configs["hanoiworld-next"].encoder_head_objective == "next"
+    assert configs["hanoiworld-random"].agent == "hanoiworld"
+    with pytest.raises(ValueError, match="unknown agent 'hanoi'; choose from"):
+        grid.plan_grid(budget, tmp_path, ["hanoi"])
+
+
+def test_steps_to_bar_and_heldout_curves__from_the_runs_curve_records(tmp_path):
+    budget = dataclasses.replace(BUDGET, tasks=("highway-fast",), seeds=(0, 1))
+
+    def curve(agent, seed, points):
+        run_dir = grid.RunSpec(agent, "highway-fast", seed).run_dir(tmp_path)
+        run_dir.mkdir(parents=True)
+        rows = [
+            {"kind": "eval", "step": 500 * (i + 1), "updates": 250 * (i + 1),
+             "collision_rate": cr, "reward_paper": reward}
+            for i, (cr, reward) in enumerate(points)
+        ]  # fmt: skip
+        (run_dir / "metrics.jsonl").write_text("\n".join(map(json.dumps, rows)) + "\n")
+
+    # highway-fast's bar: collision rate <= 0.05, paper reward >= 0.95 x 86.15 = 81.84.
+    curve("hanoiworld", 0, [(1.0, 20.0), (0.0, 85.0), (0.0, 84.0)])  # held from 1000 steps
+    curve("hanoiworld", 1, [(0.0, 85.0), (0.2, 60.0), (0.0, 85.0)])  # met, lost, met at the end
+    curve("hanoiworld-random", 0, [(0.6, 30.0), (0.4, 50.0)])
+    table = grid.steps_to_bar_table(budget, tmp_path, ["hanoiworld", "hanoiworld-random"])
+    assert "| hanoiworld | s0 1000; s1 not reached (0.00 / 85.0) |" in table
+    assert "| hanoiworld-random | s0 not reached (0.40 / 50.0) |" in table
+    path = grid.heldout_curves(budget, tmp_path, tmp_path / "c.png", grid.ABLATION)
+    assert path is not None and path.stat().st_size > 0
+    assert grid.heldout_curves(budget, tmp_path / "none", tmp_path / "d.png") is None

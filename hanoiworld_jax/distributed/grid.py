@@ -34,10 +34,12 @@ from typing import Any
 from hanoiworld_jax.distributed.runtime import init_ray, require_ray, worker_env
 from hanoiworld_jax.grid import (
     AGENTS,
+    VARIANTS,
     Budget,
     RunSpec,
     _encoder_for,
     _run_one,
+    encoder_jobs,
     plan_grid,
     print_record,
     write_status,
@@ -61,7 +63,7 @@ def run_grid_ray(
     gpus_per_run: float | None = None,
     max_retries: int = MAX_RETRIES,
     run_fn: Callable[..., dict[str, Any]] = _run_one,
-    encoder_fn: Callable[[str, Budget], str] = _encoder_for,
+    encoder_fn: Callable[..., dict[str, str]] = _encoder_for,
 ) -> list[dict[str, Any]]:
     """Runs every unfinished (agent, task, seed) of the grid as Ray tasks.
 
@@ -84,7 +86,8 @@ def run_grid_ray(
         max_retries: retries of a task whose worker or node died (not of one that raised).
         run_fn, encoder_fn: the workers (stand-ins in tests), module-level functions that a Ray
             worker can import; ``run_fn(spec, budget, out, encoder)`` returns a status record,
-            ``encoder_fn(task, budget)`` the path of the task's encoder bundle.
+            ``encoder_fn(task, budget, head_objective, variants)`` the ``{variant: path}`` of the
+            task's encoder bundles.
 
     Returns:
         One record per run submitted (``agent``, ``task``, ``seed``, ``ok``, ``wall_s``, and
@@ -128,20 +131,31 @@ def run_grid_ray(
     return records
 
 
+def _needs_encoder(spec: RunSpec) -> bool:
+    return VARIANTS[spec.agent].encoder is not None
+
+
+def _encoder_job(spec: RunSpec) -> tuple[str, str]:
+    """The (task, head objective) encoder job of a cell (:func:`grid.encoder_jobs`)."""
+    return (spec.task, VARIANTS[spec.agent].head_objective)
+
+
 def _run_tasks(
     ray: Any, todo: list[RunSpec], budget: Budget, out: Path, run_task: Any, encoder_task: Any
 ) -> list[dict[str, Any]]:
     """Submits the encoder jobs and the runs, then collects the runs as they finish."""
-    hanoi_tasks = sorted({s.task for s in todo if s.agent == "hanoiworld"})
-    encoders = {t: encoder_task.remote(t, budget) for t in hanoi_tasks}
-    # The process backend's order: the other agents' runs, then HanoiWorld's.
-    plan = [s for s in todo if s.agent != "hanoiworld"] + [
-        s for s in todo if s.agent == "hanoiworld"
-    ]
+    encoders = {
+        key: encoder_task.remote(key[0], budget, key[1], variants)
+        for key, variants in encoder_jobs(todo).items()
+    }
+    # The process backend's order: the other agents' runs, then those with a frozen encoder.
+    plan = [s for s in todo if not _needs_encoder(s)] + [s for s in todo if _needs_encoder(s)]
     submitted = time.perf_counter()
     refs = {}
     for index, spec in enumerate(plan):
-        encoder = encoders[spec.task] if spec.agent == "hanoiworld" else None
+        # The run gets its encoder job's {variant: path} (Ray resolves the reference) and
+        # picks its own bundle (_run_one, grid.pick_bundle).
+        encoder = encoders[_encoder_job(spec)] if _needs_encoder(spec) else None
         refs[run_task.remote(spec, budget, str(out), encoder)] = index
     records: list[dict[str, Any]] = [{} for _ in plan]
     encoder_errors: dict[str, str | None] = {}
@@ -156,8 +170,10 @@ def _run_tasks(
                     record = ray.get(ref)
                 except ray.exceptions.RayError as exc:
                     encoder_error = None
-                    if spec.agent == "hanoiworld":
-                        encoder_error = _encoder_error(ray, spec.task, encoders, encoder_errors)
+                    if _needs_encoder(spec):
+                        encoder_error = _encoder_error(
+                            ray, _encoder_job(spec), encoders, encoder_errors
+                        )
                     wall_s = time.perf_counter() - submitted
                     record = _failure(ray, spec, out, exc, encoder_error, wall_s)
                 records[index] = record
@@ -173,9 +189,10 @@ def _run_tasks(
 
 
 def _encoder_error(
-    ray: Any, task: str, encoders: dict[str, Any], cache: dict[str, str | None]
+    ray: Any, task: Any, encoders: dict[Any, Any], cache: dict[Any, str | None]
 ) -> str | None:
-    """The error text of ``task``'s encoder job if it failed, else None (cached per task)."""
+    """The error text of encoder job ``task`` ((task, head objective)) if it failed, else
+    None (cached per job)."""
     if task not in cache:
         try:
             ray.get(encoders[task])  # done: a run that waited on it has finished

@@ -37,12 +37,13 @@ def fake_run(spec, budget, out, encoder):
         (spec.run_dir(Path(out)) / "eval").mkdir(parents=True, exist_ok=True)
         (spec.run_dir(Path(out)) / "eval" / "summary.json").write_text("{}")
     # The encoder is in the record: the test checks that each HanoiWorld run got its task's.
+    encoder = grid.pick_bundle(spec, encoder)
     record = {**dataclasses.asdict(spec), "ok": ok, "encoder": encoder, "wall_s": 0.0}
     return record if ok else {**record, "error": "ValueError: diverged"}
 
 
-def fake_encoder(task, budget):
-    return f"/encoders/{task}"
+def fake_encoder(task, budget, head_objective="masked", variants=("trained",)):
+    return {v: f"/encoders/{task}" + ("" if v == "trained" else f"/{v}") for v in variants}
 
 
 def chaotic_run(spec, budget, out, encoder):
@@ -60,10 +61,10 @@ def chaotic_run(spec, budget, out, encoder):
     return fake_run(spec, budget, out, encoder)
 
 
-def chaotic_encoder(task, budget):
+def chaotic_encoder(task, budget, head_objective="masked", variants=("trained",)):
     if task == "merge-fast":
         raise RuntimeError("no frames")
-    return fake_encoder(task, budget)
+    return fake_encoder(task, budget, head_objective, variants)
 
 
 def _finish(out: Path, spec: grid.RunSpec) -> None:
