@@ -18,6 +18,10 @@ One line ``train_loop/<preset>`` with ``env_steps_per_s`` (collection), ``update
 (learner), the shares of the loop's wall time, ``learner_step_share`` = train / (train +
 sample) (the issue's target: >= 0.9) and ``median_s`` = learner seconds per update.
 
+``--overlap`` runs the loop with collection in a thread (``hanoiworld_jax.training.overlap``):
+``loop_s`` is then the learner's wall time (train + sample + checkpoint + its waits for data,
+``learner_wait_s``), and ``share_collect`` overlaps the other shares.
+
 Run: ``PYTHONPATH=. .venv/bin/python -m benchmarks.bench_train_loop [--updates 200]``.
 """
 
@@ -129,6 +133,7 @@ def run_once(args: argparse.Namespace, encoder: Path, run_dir: Path) -> dict[str
         num_envs=args.num_envs,
         eval_episodes=1,
         checkpoint_every=args.checkpoint_every,
+        overlap=args.overlap,
         progress=False,
     )
     probe, undo = _install_probe() if args.probe else (None, [])
@@ -162,6 +167,10 @@ def summarize_run(run: dict[str, Any]) -> dict[str, Any]:
     setup_s = run["setup_s"] or 0.0
     train_s = max(t["train"] - setup_s, 1e-12)
     loop_s = sum(t[k] for k in LOOP_KEYS) - setup_s
+    if "learner_wait" in t:
+        # --overlap: collection ran in its own thread; the loop's wall time is the learner's
+        # (its steps, sampling, checkpoints and its waits for data).
+        loop_s = t["train"] + t["sample"] + t["checkpoint"] + t["learner_wait"] - setup_s
     updates = t["updates"]
     return {
         "updates": updates,
@@ -184,6 +193,8 @@ def summarize_run(run: dict[str, Any]) -> dict[str, Any]:
         "share_checkpoint": t["checkpoint"] / loop_s,
         "learner_step_share": train_s / (train_s + t["sample"]),
         "s_per_update": train_s / updates if updates else None,
+        "learner_wait_s": t.get("learner_wait"),
+        "collector_wait_s": t.get("collector_wait"),
     }
 
 
@@ -213,6 +224,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--keep-run-dir", type=Path, default=None, help="keep the run directories under here"
     )
     parser.add_argument(
+        "--overlap", action="store_true", help="collect in a thread while training (--overlap)"
+    )
+    parser.add_argument(
         "--no-probe",
         dest="probe",
         action="store_false",
@@ -226,7 +240,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     args.updates = args.updates or (4 if args.smoke else 200)
     args.bundle_backbone = args.bundle_backbone or ("debug" if args.smoke else "tiny")
     name = f"train_loop/{args.preset}"
-    base_config = {"task": args.task, "preset": args.preset, "updates": args.updates}
+    base_config = {
+        "task": args.task,
+        "preset": args.preset,
+        "updates": args.updates,
+        "overlap": args.overlap,
+    }
     if importlib.util.find_spec("hanoiworld_jax.training") is None:
         common.emit(common.skipped(name, base_config, "hanoiworld_jax.training is missing"))
         return

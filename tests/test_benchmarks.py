@@ -232,8 +232,7 @@ def _curve(*points):
 
 
 def test_time_to_floor__needs_the_next_evaluation_to_meet_the_bar_too():
-    from hanoiworld_jax.floors import time_to_floor
-    from hanoiworld_jax.floors import FloorBar
+    from hanoiworld_jax.floors import FloorBar, time_to_floor
 
     bar = FloorBar("t", "p", reward_paper=80.0)  # collision rate <= 0.05, reward >= 80
     ok, crash, low = (0.0, 90.0), (0.2, 90.0), (0.0, 70.0)
@@ -258,8 +257,7 @@ def test_time_to_floor__needs_the_next_evaluation_to_meet_the_bar_too():
 
 
 def test_time_to_floor__never_met_reports_how_far():
-    from hanoiworld_jax.floors import time_to_floor
-    from hanoiworld_jax.floors import FloorBar
+    from hanoiworld_jax.floors import FloorBar, time_to_floor
 
     bar = FloorBar("t", "p", reward_paper=80.0)
     out = time_to_floor(_curve((0.6, 50.0), (0.2, 75.0), (0.4, 85.0), (None, 99.0)), bar)

@@ -308,6 +308,77 @@ def test_train__checkpoint_save_without_space_stops_cleanly_then_resume_works(
     assert steps[-5:] == [26, 27, 28, 29, 30]
 
 
+def test_train__overlap_ctrl_c_saves_a_paired_queue_and_resume_makes_the_serial_updates(
+    run_copy, monkeypatch
+):
+    from hanoiworld_jax.agents import world_model_agent
+
+    compiled = world_model_agent.make_train_step  # the module fixture's shared compile
+    calls = {"n": 0}
+
+    def interrupt_at_update_28(agent, **kwargs):
+        step = compiled(agent, **kwargs)
+
+        def interrupting(state, batch, key):
+            calls["n"] += 1
+            if calls["n"] == 8:  # resumed at 20; the chunk of env steps 80-90 is in flight
+                raise KeyboardInterrupt
+            return step(state, batch, key)
+
+        return interrupting
+
+    monkeypatch.setattr(world_model_agent, "make_train_step", interrupt_at_update_28)
+    with pytest.raises(KeyboardInterrupt):
+        train(config(run_copy, env_steps=100, resume=True, overlap=True))
+    # Saved at update 27 after joining the chunk in flight: the queue holds what it says.
+    queue = TransitionQueue.load(run_copy / "replay" / "27.npz")
+    assert queue.saved_with == {"updates": 27, "env_steps": 90}
+    assert queue.num_steps_added == 90
+    monkeypatch.undo()
+    # The end-of-run diagnostics compile functions of their own and are not what this checks.
+    from hanoiworld_jax.training import loop, report
+
+    monkeypatch.setattr(loop, "reward_calibration", lambda run: None)
+    monkeypatch.setattr(report, "write_run_report", lambda *args: None)
+    train(config(run_copy, env_steps=100, resume=True, overlap=True))
+    timings = json.loads((run_copy / "timings.json").read_text())
+    # The serial loop's count for 100 env steps: (100 - 20 warm-up) / (B2 x T8 / ratio 8).
+    assert timings["updates"] == 40 and timings["env_steps"] == 100
+    assert timings["learner_wait"] > 0
+    steps = [r["step"] for r in read_metrics(run_copy / "metrics.jsonl", kind="train")]
+    assert steps == list(range(1, 41))  # across the serial base run, Ctrl-C and resume
+    records = read_metrics(run_copy / "metrics.jsonl", kind="overlap")
+    assert records[-1]["replay_ratio"] == 8.0 and records[-1]["train_ratio"] == 8.0
+    assert max(r["params_lag"] for r in records) <= 5  # one chunk: 10 env steps, 5 updates
+    for step in (35, 40):
+        queue = TransitionQueue.load(run_copy / "replay" / f"{step}.npz")
+        assert queue.num_steps_added == queue.saved_with["env_steps"]
+
+
+def test_train__overlap_collector_error_stops_the_run_and_its_last_checkpoint_resumes(
+    run_copy, monkeypatch
+):
+    from hanoiworld_jax.envs.collector import Collector
+
+    real = Collector.collect
+    calls = {"n": 0}
+
+    def exploding(self, policy, num_steps):
+        calls["n"] += 1
+        if calls["n"] == 3:  # env steps 80-90, after checkpoint 25
+            real(self, policy, 3)  # part of the chunk reaches the queue
+            raise RuntimeError("env exploded")
+        return real(self, policy, num_steps)
+
+    monkeypatch.setattr(Collector, "collect", exploding)
+    with pytest.raises(RuntimeError, match="env exploded"):
+        train(config(run_copy, env_steps=100, resume=True, overlap=True))
+    monkeypatch.undo()
+    # Nothing was saved after the error: checkpoint 25 restores with a queue of its 80 steps.
+    counters, stored, _ = open_and_close(config(run_copy, env_steps=100, resume=True))
+    assert (counters.updates, counters.env_steps, stored) == (25, 80, 80)
+
+
 HOLD_LOCK = textwrap.dedent(
     """
     import sys, time

@@ -204,6 +204,7 @@ class CollectorActor:
             total_envs=setup.total_envs,
             # One actor uses the key as one local collector would: identical samples.
             key_fold=None if setup.num_actors == 1 else setup.slot,
+            encoder=self.obs.bundle,  # the local collector's one-call act path
         )
         self.collector: Any = None
         self.recorder: StepRecorder | None = None

@@ -519,7 +519,9 @@ class Collector:
 
         Args:
             policy: ``(obs [N, H, W, 3] uint8, is_first [N] bool) -> actions [N, ...]``
-                (with ``policy_on_embed``: ``(embed [N, E], is_first [N])``; with
+                (with ``policy_on_embed``: ``(embed [N, E], is_first [N])``, or, when the
+                policy has ``encodes`` true, its ``encode_and_act(encoder input, is_first)
+                -> (actions, embed [N, E])`` instead of ``encode`` then the policy; with
                 ``store_vector``: ``(vectors [N, D] float32, is_first [N])``).
             num_steps: policy calls; each writes one step per env into the queue.
 
@@ -532,20 +534,29 @@ class Collector:
             raise ValueError(f"num_steps must be >= 0, got {num_steps}.")
         n = self.num_envs
         episodes: list[EpisodeStats] = []
+        # A policy that runs the encoder in its own jitted call (the agent's fused act path,
+        # training.policies.policy_step) gets the encoder's input and returns the embeddings.
+        fused = self.policy_on_embed and bool(getattr(policy, "encodes", False))
         for _ in range(num_steps):
             obs = np.stack(self._obs)
             is_first = self._is_first.copy()
             embed = None
+            actions = None
             if self.encode is not None:
                 clips = obs if self._history is None else self._history.clips(obs, is_first)
-                embed = np.asarray(self.encode(clips))
+                if fused:
+                    actions, embed = policy.encode_and_act(clips, is_first)
+                    actions, embed = np.asarray(actions), np.asarray(embed)
+                else:
+                    embed = np.asarray(self.encode(clips))
                 if embed.ndim < 1 or embed.shape[0] != n:
                     raise ValueError(
                         f"encode returned shape {embed.shape} for {n} frames; it must return "
                         f"[{n}, E]."
                     )
-            policy_input = embed if self.policy_on_embed else obs
-            actions = np.asarray(policy(policy_input, is_first))
+            if actions is None:
+                policy_input = embed if self.policy_on_embed else obs
+                actions = np.asarray(policy(policy_input, is_first))
             if actions.ndim < 1 or actions.shape[0] != n:
                 raise ValueError(
                     f"policy returned actions of shape {actions.shape} for {n} envs; it must "

@@ -94,6 +94,10 @@ class PolicyHost:
         key_fold: fold this into the agent policy's key (collector actors pass their index
             when there are several, so that their samples are independent; None: the key as
             given, as one collector stepping every env uses it).
+        encoder: HanoiWorld's encoder bundle (``Observation.bundle``): the agent policy then
+            runs it inside its act call, one jitted call per step
+            (:func:`~hanoiworld_jax.training.policies.policy_step`); None: the collector
+            encodes, then calls the policy.
     """
 
     def __init__(
@@ -106,8 +110,10 @@ class PolicyHost:
         rows: slice | None = None,
         total_envs: int | None = None,
         key_fold: int | None = None,
+        encoder: Any = None,
     ) -> None:
         self.agent, self.act_fn, self.num_envs, self.convert = agent, act_fn, num_envs, convert
+        self.encoder = encoder
         self.total_envs = num_envs if total_envs is None else int(total_envs)
         self.rows = slice(0, num_envs) if rows is None else rows
         self.key_fold = key_fold
@@ -133,6 +139,7 @@ class PolicyHost:
                 key,
                 explore=spec.explore,
                 convert=self.convert,
+                encoder=self.encoder,
             )
             self._agent_key = spec.key
         # The train step donates its state: act with the parameters of this phase.

@@ -215,6 +215,12 @@ class TrainConfig:
     ray_envs_per_actor: int = 1
     """With --collector ray: envs each collector actor owns (--num-envs N makes ceil(N / this)
     actors of one CPU each)."""
+    overlap: bool = False
+    """Collect and train at once: a collector thread steps the envs, acting with parameters at
+    most one collect chunk old, while the learner trains (it waits when it would run ahead of
+    the train ratio). The same number of updates for the same env steps as the serial loop;
+    the params lag and both sides' idle time are logged (kind "overlap"). Local (subprocess)
+    collection only."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -256,6 +262,13 @@ class TrainConfig:
             raise ValueError(f"collector must be 'subprocess' or 'ray', got {self.collector!r}")
         if self.collector != "ray" and self.ray_address is not None:
             raise ValueError("--ray-address needs --collector ray")
+        if self.overlap and self.collector == "ray":
+            raise ValueError(
+                "overlap: --overlap runs the local collector in a thread beside the learner; "
+                "it is not supported with --collector ray (the actors' collection and "
+                "evaluation are not paused for each other): use --collector subprocess with "
+                "--overlap, or --collector ray without it"
+            )
         if self.ray_envs_per_actor < 1:
             raise ValueError(f"ray_envs_per_actor must be >= 1, got {self.ray_envs_per_actor}")
         if self.keep_checkpoints < 1:

@@ -54,7 +54,19 @@ class ActionCounter:
         self.counts = np.zeros(num_actions, np.int64)
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-        actions = self.policy(obs, is_first)
+        return self._count(self.policy(obs, is_first))
+
+    @property
+    def encodes(self) -> bool:
+        """Whether the wrapped policy runs the frozen encoder itself (``encode_and_act``)."""
+        return bool(getattr(self.policy, "encodes", False))
+
+    def encode_and_act(self, frames: np.ndarray, is_first: np.ndarray) -> tuple[Any, Any]:
+        """The wrapped policy's ``encode_and_act``, its actions counted."""
+        actions, embed = self.policy.encode_and_act(frames, is_first)
+        return self._count(actions), embed
+
+    def _count(self, actions: Any) -> Any:
         if np.issubdtype(np.asarray(actions).dtype, np.integer):
             self.counts += np.bincount(np.asarray(actions).ravel(), minlength=self.counts.size)[
                 : self.counts.size

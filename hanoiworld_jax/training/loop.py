@@ -8,6 +8,8 @@
    budget is spent: collection with the random warm-up policy, then with the agent's exploring
    policy; training up to the number of updates the train ratio allows so far, with a
    checkpoint every ``checkpoint_every`` updates. :meth:`Run.save` at the end (and on Ctrl-C).
+   With ``--overlap`` the two run at once (:mod:`hanoiworld_jax.training.overlap`): a collector
+   thread steps the envs while this thread trains, under the same train ratio.
 4. :func:`evaluate_agent` on held-out seeds and the run report.
 
 The run directory survives damage (README, "Reliability"): one writer at a time
@@ -131,6 +133,10 @@ class Run:
     """The last update's metrics, fetched one update late (the host never waits on a step)."""
     agent_policy_key: tuple[int, ...] | None = None
     """The agent collection policy's root key, fixed when it first takes over from the warm-up."""
+    chunk_in_flight: bool = False
+    """``--overlap``: a collect chunk's steps are (partly) in the queue but not yet in the
+    counters (it runs, or it failed). :meth:`save` saves nothing then: the queue file would not
+    hold the steps its counters say."""
 
     @property
     def steps_per_update(self) -> float:
@@ -155,6 +161,17 @@ class Run:
         """
         step = self.counters.updates
         if self.checkpointer.latest_step() == step:
+            return
+        if self.chunk_in_flight:
+            # Only after a collector failure or a second Ctrl-C while a chunk was finishing:
+            # the overlapped loop joins its chunk before every save it makes.
+            kept = self.checkpointer.latest_step()
+            log.warning(
+                "not saving update %d: a collect chunk is in flight, so the queue does not hold "
+                "the steps the counters say; the last checkpoint (%s) is the one to resume",
+                step,
+                kept,
+            )
             return
         t0 = time.perf_counter()
         counters = dataclasses.asdict(self.counters)
@@ -607,7 +624,7 @@ def make_collection(
             shutdown=owns_ray,
         )
     collector = make_collector(obs, env_fn, sched.num_envs, queue, seed=seed)
-    policies = PolicyHost(agent, act_fn, sched.num_envs, convert=obs.policy_obs)
+    policies = PolicyHost(agent, act_fn, sched.num_envs, convert=obs.policy_obs, encoder=obs.bundle)
     return LocalCollection(collector, policies)
 
 
@@ -637,15 +654,31 @@ def collect_phase(run: Run) -> None:
     """Phases 2 and 3, collection: ``collect_chunk`` policy calls (fewer at the end of the
     budget) into the queue, through the run's collection backend; finished episodes are
     logged, and so are episodes lost with an env, a worker or a collector actor."""
-    sched, counters = run.sched, run.counters
     t0 = time.perf_counter()
+    spec, calls = chunk_plan(run)
+    result = run.collector.collect(
+        spec, run.state.params, calls, params_version=run.counters.updates
+    )
+    record_chunk(run, spec, calls, result, time.perf_counter() - t0)
+
+
+def chunk_plan(run: Run) -> tuple[PolicySpec, int]:
+    """The next collect chunk: its policy and its number of policy calls (``collect_chunk``,
+    fewer at the end of the budget)."""
+    sched, counters = run.sched, run.counters
     spec = _collect_spec(run)
     remaining = math.ceil((sched.env_steps - counters.env_steps) / sched.num_envs)
-    calls = min(sched.collect_chunk, remaining)
-    result = run.collector.collect(spec, run.state.params, calls, params_version=counters.updates)
+    return spec, min(sched.collect_chunk, remaining)
+
+
+def record_chunk(run: Run, spec: PolicySpec, calls: int, result: Any, seconds: float) -> None:
+    """Counts a finished collect chunk (``calls`` policy calls of every env, ``seconds`` of
+    collection) into the counters and logs its episodes, its action counts and the episodes
+    it lost."""
+    sched, counters = run.sched, run.counters
     counters.collect_calls += 1
     counters.env_steps += calls * sched.num_envs
-    run.timings["collect"] += time.perf_counter() - t0
+    run.timings["collect"] += seconds
     if result.action_counts is not None:
         source = "warmup" if spec.kind == "random" else "agent"
         log_collect_actions(run, result.action_counts, source)
@@ -679,56 +712,105 @@ def collect_phase(run: Run) -> None:
         run.bar.update(calls * sched.num_envs)
 
 
-def update_target(run: Run) -> int:
+def update_target(run: Run, env_steps: int | None = None, stored: int | None = None) -> int:
     """The number of updates the train ratio allows after the env steps so far (0 during the
-    warm-up and while the queue holds less than one sequence)."""
-    sched, counters = run.sched, run.counters
-    if counters.env_steps < sched.warmup_steps or len(run.queue) < run.agent.cfg.seq_len:
+    warm-up and while the queue holds less than one sequence).
+
+    Args:
+        env_steps: the env steps to count (default: the counters').
+        stored: the steps the queue holds (default: its length now). The overlapped loop
+            passes the length when its last chunk was counted: the queue already holds part of
+            the chunk in flight, which the counters do not count yet.
+    """
+    sched = run.sched
+    env_steps = run.counters.env_steps if env_steps is None else env_steps
+    stored = len(run.queue) if stored is None else stored
+    if env_steps < sched.warmup_steps or stored < run.agent.cfg.seq_len:
         return 0
-    return int((counters.env_steps - sched.warmup_steps) / run.steps_per_update)
+    return int((env_steps - sched.warmup_steps) / run.steps_per_update)
 
 
 def update_phase(run: Run) -> None:
     """Phase 3, training: train steps on prefetched replay batches up to :func:`update_target`,
     a checkpoint every ``checkpoint_every`` updates and an evaluation (a point of the learning
     curve) every ``eval_every``."""
-    import jax
-
-    from hanoiworld_jax.replay import Prefetcher
-
     target = update_target(run)
     if target <= run.counters.updates:
         return
-    counters, timings = run.counters, run.timings
-    batch_size, seq_len = run.agent.cfg.batch_size, run.agent.cfg.seq_len
     t0 = time.perf_counter()
-    with Prefetcher(
-        run.queue, batch_size, seq_len, depth=2, terminal_fraction=run.sched.terminal_fraction
-    ) as prefetch:
-        timings["sample"] += time.perf_counter() - t0
-        while counters.updates < target:
-            t1 = time.perf_counter()
-            batch = run.obs.to_batch(prefetch.next())
-            timings["sample"] += time.perf_counter() - t1
-            t1 = time.perf_counter()
-            key = jax.random.fold_in(run.key_train, counters.updates)
-            run.state, metrics = run.train_step(run.state, batch, key)
-            counters.updates += 1
-            run.flush_metrics()
-            run.pending = (counters.updates, metrics)
-            timings["train"] += time.perf_counter() - t1
-            if counters.updates % run.sched.checkpoint_every == 0:
-                run.flush_metrics()
-                run.save()
-            if run.sched.eval_every and counters.updates % run.sched.eval_every == 0:
-                run.flush_metrics()
-                evaluate_during_training(run)
-    if run.bar is not None:
-        run.bar.set_postfix(
-            updates=counters.updates,
-            ret=f"{run.last_return:.2f}",
-            sps=f"{counters.env_steps / max(sum(timings.values()), 1e-9):.0f}",
-        )
+    with open_prefetcher(run) as prefetch:
+        run.timings["sample"] += time.perf_counter() - t0
+        while run.counters.updates < target:
+            train_update(run, prefetch)
+    show_progress(run)
+
+
+def open_prefetcher(run: Run) -> Any:
+    """A :class:`~hanoiworld_jax.replay.Prefetcher` of the run's replay batches ``[B, T]``."""
+    from hanoiworld_jax.replay import Prefetcher
+
+    return Prefetcher(
+        run.queue,
+        run.agent.cfg.batch_size,
+        run.agent.cfg.seq_len,
+        depth=2,
+        terminal_fraction=run.sched.terminal_fraction,
+    )
+
+
+def train_update(
+    run: Run,
+    prefetch: Any,
+    before_checkpoint: Any = None,
+    before_eval: Any = None,
+) -> None:
+    """One train step on the next prefetched batch, then the checkpoint and the evaluation
+    during training that its update count is due.
+
+    Args:
+        prefetch: the run's :func:`open_prefetcher`.
+        before_checkpoint, before_eval: called (no arguments) before a checkpoint and before
+            an evaluation during training: the overlapped loop joins its collect chunk there,
+            so that the saved queue holds exactly the counted steps.
+    """
+    import jax
+
+    counters, timings = run.counters, run.timings
+    t1 = time.perf_counter()
+    batch = run.obs.to_batch(prefetch.next())
+    timings["sample"] += time.perf_counter() - t1
+    t1 = time.perf_counter()
+    key = jax.random.fold_in(run.key_train, counters.updates)
+    run.state, metrics = run.train_step(run.state, batch, key)
+    counters.updates += 1
+    run.flush_metrics()
+    run.pending = (counters.updates, metrics)
+    timings["train"] += time.perf_counter() - t1
+    if counters.updates % run.sched.checkpoint_every == 0:
+        if before_checkpoint is not None:
+            before_checkpoint()
+        run.flush_metrics()
+        run.save()
+    if run.sched.eval_every and counters.updates % run.sched.eval_every == 0:
+        if before_eval is not None:
+            before_eval()
+        run.flush_metrics()
+        evaluate_during_training(run)
+
+
+def show_progress(run: Run) -> None:
+    """The progress bar's updates, last return and env steps per second."""
+    if run.bar is None:
+        return
+    timings = run.timings
+    seconds = sum(timings.values())
+    if "learner_wait" in timings:  # --overlap: collection ran beside the rest, in a thread
+        seconds -= timings["collect"] + timings["collector_wait"]
+    run.bar.set_postfix(
+        updates=run.counters.updates,
+        ret=f"{run.last_return:.2f}",
+        sps=f"{run.counters.env_steps / max(seconds, 1e-9):.0f}",
+    )
 
 
 def evaluate_selected(run: Run) -> dict[str, Any] | None:
@@ -817,9 +899,14 @@ def _train_opened(run: Run) -> dict[str, Any]:
     interrupted = False
     try:
         try:
-            while not run.done:
-                collect_phase(run)
-                update_phase(run)
+            if cfg.overlap:
+                from hanoiworld_jax.training.overlap import train_overlapped
+
+                train_overlapped(run)
+            else:
+                while not run.done:
+                    collect_phase(run)
+                    update_phase(run)
             run.flush_metrics()
             run.save()
         except KeyboardInterrupt:

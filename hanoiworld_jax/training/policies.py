@@ -4,6 +4,7 @@ the trained agent in the evaluation protocol (greedy, one episode at a time).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,54 @@ class RandomPolicy:
         return self.rng.uniform(-1.0, 1.0, size=(self.num_envs, self.size)).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=32)
+def policy_step(act_fn: Any, embed_fn: Any = None) -> Any:
+    """The act path of one step of N envs as ONE jitted call (one dispatch, one program).
+
+    Without ``embed_fn``: the per-call key ``fold_in(root_key, call)`` and the agent's act
+    function (its own encoder, RSSM ``obs_step`` and actor, already one jitted function).
+    With ``embed_fn`` (HanoiWorld's frozen encoder, ``(encoder_params, frames) -> [N, E]``):
+    the encoder too, its standardisation and the float16 rounding replay stores, so the
+    collector makes one call per step instead of the encoder's, two eager normalisation ops,
+    the eager ``fold_in`` and the act function's. Cached per (act function, encoder), so every
+    policy of a run shares one compiled program.
+
+    Returns:
+        jitted ``(params, carry, obs, is_first [N] bool, root_key, call int32 [],
+        encoder, explore) -> (carry, action, embed)``: ``obs`` is the act function's input
+        without ``embed_fn``, else the encoder's (frames or clips, uint8); ``encoder`` is
+        ``(params, mean [E] | None, std [E] | None)`` or None; ``embed`` [N, E] float16 (what
+        replay stores) or None; ``explore`` is static.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    def step(
+        params: Any,
+        carry: Any,
+        obs: Any,
+        is_first: Any,
+        root_key: Any,
+        call: Any,
+        encoder: Any,
+        explore: bool,
+    ) -> tuple[Any, Any, Any]:
+        key = jax.random.fold_in(root_key, call)
+        embed16 = None
+        if embed_fn is not None:
+            encoder_params, mean, std = encoder
+            embed = embed_fn(encoder_params, obs)
+            if mean is not None:
+                embed = (embed - mean) / std
+            # Rounded to float16 as replay stores it: acting sees what the world model learns on.
+            embed16 = embed.astype(jnp.float16)
+            obs = embed16.astype(jnp.float32)
+        carry, action = act_fn(params, carry, obs, is_first, key, explore=explore)
+        return carry, action, embed16
+
+    return jax.jit(step, static_argnames="explore")
+
+
 class AgentPolicy:
     """The agent's act function as a host policy on observations ``[N, ...]`` (embeddings
     ``[N, E]`` for HanoiWorld, frames ``[N, 64, 64, 3]`` for DreamerV3, state vectors
@@ -41,6 +90,9 @@ class AgentPolicy:
     Keeps the RSSM carry between calls; row i resets when ``is_first[i]``. Keys are
     ``fold_in(root, call index)`` so a policy is reproducible given its seed. ``convert`` maps
     the collector's input to what the act function reads (:meth:`Observation.policy_obs`).
+    Each call is one jitted :func:`policy_step`. With ``encoder`` (HanoiWorld's
+    :class:`~hanoiworld_jax.encoder.bundle.EncoderBundle`) the policy also offers
+    :meth:`encode_and_act`, which runs the frozen encoder inside that same call.
     """
 
     def __init__(
@@ -53,6 +105,7 @@ class AgentPolicy:
         *,
         explore: bool,
         convert: Any = None,
+        encoder: Any = None,
     ) -> None:
         import jax
 
@@ -64,19 +117,69 @@ class AgentPolicy:
         self.key = key
         self.calls = 0
         self.convert = convert
+        self._step = policy_step(act_fn)
+        self._fused = None
+        if encoder is not None:
+            from hanoiworld_jax.encoder.bundle import jitted_embed_fn
 
-    def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+            embed_fn = jitted_embed_fn(encoder.backbone_config, encoder.head, encoder.image_size)
+            self._fused = policy_step(act_fn, embed_fn)
+            norm = encoder.embed_norm
+            # As EncoderBundle.embed standardises (the same arrays, on device once).
+            mean, std = (
+                (None, None)
+                if norm is None
+                else (jax.numpy.asarray(norm["mean"]), jax.numpy.asarray(norm["std"]))
+            )
+            self._encoder = (encoder.params, mean, std)
+
+    @property
+    def encodes(self) -> bool:
+        """Whether :meth:`encode_and_act` runs the frozen encoder in the act call."""
+        return self._fused is not None
+
+    def _next(self, is_first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(is_first with every row reset on the first call, this call's index)."""
         if self.calls == 0:
             # A policy may take over mid-episode (after warm-up): start every row afresh.
             is_first = np.ones_like(is_first, dtype=bool)
+        call = np.int32(self.calls)
+        self.calls += 1
+        return np.asarray(is_first, bool), call
+
+    def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+        is_first, call = self._next(is_first)
         if self.convert is not None:
             obs = self.convert(obs)
-        key = self.jax.random.fold_in(self.key, self.calls)
-        self.calls += 1
-        self.carry, action = self.act_fn(
-            self.params, self.carry, obs, np.asarray(is_first, bool), key, explore=self.explore
+        self.carry, action, _ = self._step(
+            self.params, self.carry, obs, is_first, self.key, call, None, explore=self.explore
         )
         return np.asarray(action)
+
+    def encode_and_act(self, frames: np.ndarray, is_first: np.ndarray) -> tuple[Any, Any]:
+        """The frozen encoder and the act function in one jitted call.
+
+        Args:
+            frames: what the encoder bundle's ``embed`` takes: uint8 ``[N, 64, 64, 3]``, or
+                clips ``[N, 2, 64, 64, 3]``.
+            is_first: [N] bool.
+
+        Returns:
+            (actions [N, ...], embeddings [N, E] float16 as replay stores them).
+        """
+        assert self._fused is not None, "built without an encoder"
+        is_first, call = self._next(is_first)
+        self.carry, action, embed = self._fused(
+            self.params,
+            self.carry,
+            frames,
+            is_first,
+            self.key,
+            call,
+            self._encoder,
+            explore=self.explore,
+        )
+        return np.asarray(action), np.asarray(embed)
 
 
 class EvalAgentPolicy:
