@@ -22,9 +22,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from hanoiworld_jax.encoder.ablation import load_run_config, load_run_frames
 from hanoiworld_jax.encoder.bundle import EncoderBundle, load_bundle
 from hanoiworld_jax.encoder.config import PretrainConfig
-from hanoiworld_jax.encoder.frames import FrameSet, load_frame_dir
+from hanoiworld_jax.encoder.frames import FrameSet
 from hanoiworld_jax.encoder.probe import RANDOM_KEYS, linear_probe, mean_scores
 from hanoiworld_jax.encoder.steps import make_head_step
 
@@ -38,24 +39,11 @@ def load_run(run: Path) -> tuple[PretrainConfig, EncoderBundle, FrameSet]:
                 f"{run} has no {name}: pass the out_dir of a finished `hanoiworld "
                 "pretrain-encoder` run"
             )
-    fields = json.loads((run / "config.json").read_text())
-    types = {f.name: f.type for f in dataclasses.fields(PretrainConfig)}
-    kwargs = {}
-    for key, value in fields.items():
-        if key not in types:
-            continue  # a field of another version: ignore rather than fail
-        if isinstance(value, list):
-            value = tuple(value)
-        if key in ("out_dir", "frame_dir", "backbone_checkpoint") and value is not None:
-            value = Path(value)
-        kwargs[key] = value
-    cfg = PretrainConfig(**kwargs)
-    if cfg.frame_dir is not None:
-        frames = load_frame_dir(cfg.frame_dir)
-    elif (run / "frames.npz").exists():
-        frames = FrameSet.load(run / "frames.npz")
-    else:
-        raise SystemExit(f"{run} has no frames.npz and its config names no frame_dir")
+    cfg = load_run_config(run)
+    try:
+        frames = load_run_frames(run, cfg)
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
     return cfg, load_bundle(run / "bundle"), frames
 
 

@@ -197,6 +197,20 @@ def load_run_config(run_dir: str | Path) -> PretrainConfig:
     return PretrainConfig(**kwargs)
 
 
+def load_run_frames(run_dir: str | Path, cfg: PretrainConfig) -> FrameSet:
+    """A run's frames: its config's ``frame_dir``, else its cached ``frames.npz``.
+
+    Raises:
+        FileNotFoundError: neither exists.
+    """
+    run_dir = Path(run_dir)
+    if cfg.frame_dir is not None:
+        return load_frame_dir(cfg.frame_dir)
+    if (run_dir / "frames.npz").exists():
+        return FrameSet.load(run_dir / "frames.npz")
+    raise FileNotFoundError(f"{run_dir} has no frames.npz and its config names no frame_dir")
+
+
 def write_ablation_bundles(
     run_dir: str | Path, seed: int | None = None, out_dir: str | Path | None = None
 ) -> dict[str, Path]:
@@ -225,13 +239,7 @@ def write_ablation_bundles(
                 "pretrain-encoder` run"
             )
     cfg = load_run_config(run_dir)
-    if cfg.frame_dir is not None:
-        frames = load_frame_dir(cfg.frame_dir)
-    elif (run_dir / "frames.npz").exists():
-        frames = FrameSet.load(run_dir / "frames.npz")
-    else:
-        raise FileNotFoundError(f"{run_dir} has no frames.npz and its config names no frame_dir")
-    train, _ = frames.split_episodes(cfg.holdout_fraction, cfg.seed)
+    train, _ = load_run_frames(run_dir, cfg).split_episodes(cfg.holdout_fraction, cfg.seed)
     trained = load_bundle(run_dir / VARIANT_DIRS["trained"])
     seed = cfg.seed if seed is None else int(seed)
     # pretrain_encoder's split of its root key: (backbone, head, random, steps).
