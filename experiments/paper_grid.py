@@ -19,6 +19,8 @@ with a random head and the predictive head; DreamerV3 on pixels; the kinematics 
 
     python experiments/paper_grid.py --budget quick --agents ablation --out runs/grid_ablation
 
+``--tasks`` and ``--seeds`` run part of a budget into the same directories (e.g. ``--tasks
+highway-fast --seeds 0`` first, the rest later with the same --out).
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
 kill. Writes <out>/results.md, results.json, learning_curves.png and runs/<agent>_<task>_seed<s>/.
 ``--backend ray`` runs each (agent, task, seed) as a Ray task (the optional extra ``.[ray]``) on a
@@ -75,6 +77,16 @@ def main(argv: list[str] | None = None) -> int:
         help="CPUs each Ray task declares (--backend ray; 1, the default, also makes its XLA "
         "single-threaded)",
     )
+    parser.add_argument(
+        "--tasks",
+        default=None,
+        help="comma-separated subset of the budget's tasks (default: all of them)",
+    )
+    parser.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated subset of seeds, e.g. 0 or 0,1 (default: the budget's)",
+    )
     parser.add_argument("--report-only", action="store_true", help="tables from finished runs")
     parser.add_argument("--floors", type=Path, default=Path("docs/floors/floors.json"))
     args = parser.parse_args(argv)
@@ -90,6 +102,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--cpus-per-run must be >= 1")
     if args.backend != "ray" and (args.ray_address is not None or args.cpus_per_run != 1):
         parser.error("--ray-address and --cpus-per-run need --backend ray")
+    try:
+        budget = grid.subset(
+            grid.BUDGETS[args.budget],
+            tasks=[t for t in args.tasks.split(",") if t] if args.tasks is not None else None,
+            seeds=[int(s) for s in args.seeds.split(",") if s] if args.seeds is not None else None,
+        )
+    except ValueError as error:  # also a seed that is not an integer
+        parser.error(f"--tasks/--seeds: {error}")
     out = args.out or Path("runs") / f"grid_{args.budget}"
     if args.report_only and not out.is_dir():
         parser.error(f"--report-only: no grid directory {out} (pass the --out of a grid run)")
@@ -97,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     if not args.report_only:
         records = grid.run_grid(
-            grid.BUDGETS[args.budget],
+            budget,
             out,
             agents=agents,
             jobs=args.jobs,
@@ -108,7 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         failed = sum(not r["ok"] for r in records)
     command = "python experiments/paper_grid.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
     path = grid.write_report(
-        args.budget, out, agents=agents, floors_path=args.floors, command=command.strip()
+        args.budget,
+        out,
+        agents=agents,
+        floors_path=args.floors,
+        command=command.strip(),
+        budget=budget,
     )
     print(path.read_text())
     if failed:

@@ -224,6 +224,31 @@ BUDGETS: dict[str, Budget] = {
 }
 
 
+def subset(
+    budget: Budget, tasks: Sequence[str] | None = None, seeds: Sequence[int] | None = None
+) -> Budget:
+    """The budget restricted to some of its tasks and seeds (the same schedule for each run).
+
+    A grid run on a subset writes the same run directories as the whole budget would, so the
+    rest can be added later to the same ``--out`` and the report grows with it.
+
+    Raises:
+        ValueError: a task or seed the budget does not have, or an empty selection.
+    """
+    if tasks is not None:
+        unknown = [t for t in tasks if t not in budget.tasks]
+        if unknown or not tasks:
+            raise ValueError(
+                f"tasks {list(unknown) or 'none'} not in this budget; choose from {budget.tasks}"
+            )
+        budget = dataclasses.replace(budget, tasks=tuple(tasks))
+    if seeds is not None:
+        if not seeds or any(s < 0 for s in seeds):
+            raise ValueError(f"seeds must be non-negative integers, got {list(seeds)}")
+        budget = dataclasses.replace(budget, seeds=tuple(seeds))
+    return budget
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
     agent: str
@@ -782,9 +807,13 @@ def write_report(
     agents: Sequence[str] = AGENTS,
     floors_path: Path = Path("docs/floors/floors.json"),
     command: str | None = None,
+    budget: Budget | None = None,
 ) -> Path:
-    """results.md, results.json and learning_curves.png under ``out``."""
-    budget = BUDGETS[budget_name]
+    """results.md, results.json and learning_curves.png under ``out``.
+
+    ``budget`` (default ``BUDGETS[budget_name]``) is the grid as run, e.g. a :func:`subset`.
+    """
+    budget = budget or BUDGETS[budget_name]
     out = Path(out)
     results = collect_results(budget, out, agents)
     floors = load_floors(floors_path, budget.tasks)

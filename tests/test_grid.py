@@ -237,3 +237,17 @@ def test_steps_to_bar_and_heldout_curves__from_the_runs_curve_records(tmp_path):
     path = grid.heldout_curves(budget, tmp_path, tmp_path / "c.png", grid.ABLATION)
     assert path is not None and path.stat().st_size > 0
     assert grid.heldout_curves(budget, tmp_path / "none", tmp_path / "d.png") is None
+
+
+def test_subset__runs_part_of_a_budget_and_the_rest_later_into_the_same_grid(tmp_path):
+    part = grid.subset(BUDGET, tasks=["merge-fast"], seeds=[1])
+    records = grid.run_grid(part, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    assert {(r["task"], r["seed"]) for r in records} == {("merge-fast", 1)}
+    results = grid.collect_results(BUDGET, tmp_path)
+    assert results["hanoiworld"]["merge-fast"]["seeds"] == [1]
+    rest = grid.run_grid(BUDGET, tmp_path, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    assert len(rest) == 3 * 2 * 2 - 3  # the subset's three runs are not rerun
+    with pytest.raises(ValueError, match="not in this budget"):
+        grid.subset(BUDGET, tasks=["roundabout-fast"])
+    with pytest.raises(ValueError, match="seeds must be"):
+        grid.subset(BUDGET, seeds=[])
