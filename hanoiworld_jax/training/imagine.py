@@ -434,8 +434,9 @@ def plot_horizon_errors(summary: dict[str, Any], path: Path) -> Path:
     ax_f.legend(fontsize=7)
     decoder = summary["decoder"]
     fig.suptitle(
+        # Two lines: the decoder's description is long and one line overran the figure.
         f"{summary['agent']} on {summary['task']}: open-loop imagination error over "
-        f"{summary['episodes']} held-out episodes ({summary['restarts']} restarts; {decoder})",
+        f"{summary['episodes']} held-out episodes ({summary['restarts']} restarts)\n{decoder}",
         fontsize=9,
     )
     fig.tight_layout()
