@@ -190,8 +190,10 @@ def test_pretrain_encoder__both_stage_losses_fall(run):
     cfg, _ = run
     backbone = [r["loss/vjepa_l1"] for r in _rows(cfg.out_dir, "backbone")]
     head = [r["loss/total"] for r in _rows(cfg.out_dir, "head")]
-    assert np.mean(backbone[-3:]) < np.mean(backbone[:3])
-    assert np.mean(head[-3:]) < np.mean(head[:3])
+    # By a margin: measured 0.88 (backbone) and 0.86 (head) of the first three steps' loss here,
+    # and 0.9987 / 0.9978 with both learning rates at 1e-12 (batch noise alone).
+    assert np.mean(backbone[-3:]) < 0.95 * np.mean(backbone[:3])
+    assert np.mean(head[-3:]) < 0.95 * np.mean(head[:3])
 
 
 def test_head_vs_random_head_script__reproduces_the_runs_trained_head(run):
