@@ -19,6 +19,8 @@ with a random head and the predictive head; DreamerV3 on pixels; the kinematics 
 
     python experiments/paper_grid.py --budget quick --agents ablation --out runs/grid_ablation
 
+``--archive DEST`` copies each finished run's records (no weights, replay or video) to DEST as
+it lands, with the report: commit DEST, and ``--report-only --out DEST`` rebuilds the tables.
 ``--tasks`` and ``--seeds`` run part of a budget into the same directories (e.g. ``--tasks
 highway-fast --seeds 0`` first, the rest later with the same --out).
 Finished runs are skipped and interrupted ones resumed, so the command can be rerun after a
@@ -36,7 +38,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from hanoiworld_jax import grid
+from hanoiworld_jax import archive, grid
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,6 +89,15 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="comma-separated subset of seeds, e.g. 0 or 0,1 (default: the budget's)",
     )
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=None,
+        metavar="DEST",
+        help="also copy each finished run's records (no checkpoints, replay or video) to "
+        "DEST/runs/ as it finishes, and write the report there too: small enough to commit, "
+        "and --report-only --out DEST rebuilds the tables (hanoiworld_jax.archive)",
+    )
     parser.add_argument("--report-only", action="store_true", help="tables from finished runs")
     parser.add_argument("--floors", type=Path, default=Path("docs/floors/floors.json"))
     args = parser.parse_args(argv)
@@ -113,7 +124,15 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"grid_{args.budget}"
     if args.report_only and not out.is_dir():
         parser.error(f"--report-only: no grid directory {out} (pass the --out of a grid run)")
+    if args.archive is not None and args.archive.resolve() == out.resolve():
+        parser.error(f"--archive {args.archive} is the grid's own --out: choose another folder")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+
+    def archive_finished(record: dict) -> None:
+        spec = grid.RunSpec(record["agent"], record["task"], record["seed"])
+        if record["ok"] and grid.is_done(spec, out):
+            archive.archive_run(spec.run_dir(out), spec.run_dir(args.archive))
+
     failed = 0
     if not args.report_only:
         records = grid.run_grid(
@@ -124,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             backend=args.backend,
             ray_address=args.ray_address,
             cpus_per_run=args.cpus_per_run,
+            after_run=archive_finished if args.archive and args.backend == "process" else None,
         )
         failed = sum(not r["ok"] for r in records)
     command = "python experiments/paper_grid.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
@@ -135,6 +155,17 @@ def main(argv: list[str] | None = None) -> int:
         command=command.strip(),
         budget=budget,
     )
+    if args.archive is not None:
+        archived = archive.archive_grid(out, args.archive)
+        grid.write_report(
+            args.budget,
+            args.archive,
+            agents=agents,
+            floors_path=args.floors,
+            command=command.strip(),
+            budget=budget,
+        )
+        print(f"archived {len(archived)} finished run(s) and the report to {args.archive}")
     print(path.read_text())
     if failed:
         print(f"{failed} run(s) failed; see <run>/error.txt", file=sys.stderr)

@@ -408,6 +408,7 @@ def run_grid(
     backend: str = "process",
     ray_address: str | None = None,
     cpus_per_run: int = 1,
+    after_run: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Runs every unfinished (agent, task, seed) of the grid, ``jobs`` at a time.
 
@@ -428,6 +429,8 @@ def run_grid(
             (:func:`hanoiworld_jax.distributed.grid.run_grid_ray`).
         ray_address: the cluster to join (backend ``"ray"``; None starts a local one).
         cpus_per_run: CPUs each Ray task declares (backend ``"ray"``).
+        after_run: called with each run's status record as it is collected (process
+            backend; e.g. :func:`hanoiworld_jax.archive.archive_run` of a finished run).
 
     Raises:
         ValueError: an unknown agent or backend, or a Ray option with the process backend.
@@ -435,6 +438,8 @@ def run_grid(
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {BACKENDS}")
     if backend == "ray":
+        if after_run is not None:
+            raise ValueError("after_run needs the process backend (Ray returns at the end)")
         # Imported here: only the Ray backend may load Ray (the optional extra).
         from hanoiworld_jax.distributed.grid import run_grid_ray
 
@@ -481,6 +486,8 @@ def run_grid(
             record = future.result()
             records.append(record)
             print_record(record)
+            if after_run is not None:
+                after_run(record)
     write_status(out, records)
     return records
 

@@ -251,3 +251,57 @@ def test_subset__runs_part_of_a_budget_and_the_rest_later_into_the_same_grid(tmp
         grid.subset(BUDGET, tasks=["roundabout-fast"])
     with pytest.raises(ValueError, match="seeds must be"):
         grid.subset(BUDGET, seeds=[])
+
+
+def test_archive__holds_what_the_tables_need_and_no_weights(tmp_path):
+    from hanoiworld_jax import archive
+
+    out, dest = tmp_path / "grid", tmp_path / "archive"
+    grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    run_dir = grid.RunSpec("hanoiworld", "highway-fast", 0).run_dir(out)
+    (run_dir / "checkpoints" / "40").mkdir(parents=True)
+    (run_dir / "eval" / "episode_000.mp4").write_bytes(b"video")
+    with (run_dir / "metrics.jsonl").open("a") as f:
+        for step in range(12):
+            f.write(json.dumps({"kind": "train", "step": step, "loss": 1.0}) + "\n")
+        f.write('{"kind": "tra')  # a torn last line, as a kill leaves it
+    archived = archive.archive_grid(out, dest, train_every=5)
+    assert len(archived) == 3 * 2 * 2  # the stand-in finishes every run
+    assert grid.collect_results(BUDGET, dest) == grid.collect_results(BUDGET, out)
+    kept = dest / "runs" / run_dir.name
+    assert not (kept / "checkpoints").exists() and not (kept / "eval" / "episode_000.mp4").exists()
+    rows = [json.loads(line) for line in (kept / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [0, 5, 10, 11]  # and the last
+    assert sum(r["kind"] == "episode" for r in rows) == 3  # other records whole
+    # A grid continued on the archive skips its runs.
+    assert grid.run_grid(BUDGET, dest, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder) == []
+    with pytest.raises(ValueError, match="the grid itself"):
+        archive.archive_grid(out, out)
+    with pytest.raises(FileNotFoundError, match="no runs/ folder"):
+        archive.archive_grid(tmp_path / "nothing", dest)
+
+
+def test_paper_grid_script__report_only_on_a_subset_with_an_archive(tmp_path, monkeypatch):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "paper_grid.py"
+    spec = importlib.util.spec_from_file_location("paper_grid", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setitem(grid.BUDGETS, "test", BUDGET)
+    out, dest = tmp_path / "grid", tmp_path / "archive"
+    grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    floors = Path(__file__).resolve().parents[1] / "docs" / "floors" / "floors.json"
+    argv = ["--budget", "test", "--out", str(out), "--tasks", "merge-fast", "--seeds", "1",
+            "--report-only", "--archive", str(dest), "--floors", str(floors)]  # fmt: skip
+    assert script.main(argv) == 0
+    assert sorted(p.name for p in (dest / "runs").iterdir()) == sorted(
+        p.name for p in (out / "runs").iterdir()
+    )
+    report = json.loads((dest / "results.json").read_text())["results"]
+    assert set(report["hanoiworld"]) == {"merge-fast"}
+    assert report["hanoiworld"]["merge-fast"]["seeds"] == [1]
+    with pytest.raises(SystemExit):
+        script.main(["--budget", "test", "--out", str(out), "--archive", str(out)])
+    with pytest.raises(SystemExit):
+        script.main(["--budget", "test", "--out", str(out), "--tasks", "roundabout-fast"])

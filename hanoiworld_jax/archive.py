@@ -1,0 +1,100 @@
+"""Keep a grid's results small enough to commit: each finished run's records, no weights.
+
+A grid run directory holds checkpoints, the replay queue and videos (tens of MB per run) next
+to the few records its tables and curves are made of. :func:`archive_grid` copies only those
+records of every finished run into ``dest/runs/<agent>_<task>_seed<s>/`` with the same layout,
+so that ``paper_grid.py --report-only --out DEST`` rebuilds the same tables and curves from
+the archive, and a later grid given ``--out`` on a copy of it skips the archived runs (a run is
+finished when its ``eval/summary.json`` exists: :func:`hanoiworld_jax.grid.is_done`).
+
+Kept per run (whatever of it exists): ``config.json``, ``meta.json``, ``timings.json``,
+``report.md``; ``eval/`` and ``eval_selected/`` (``episodes.jsonl``, ``summary.json``,
+``summary.md``); ``curve/update_*/`` (the same three); ``metrics.jsonl`` with its ``train``
+records thinned to one in ``train_every`` (the evaluation, episode and action records whole).
+Archiving is idempotent: a run already archived is copied again (its records only grow).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+RUN_FILES = ("config.json", "meta.json", "timings.json", "report.md")
+"""Top-level records of a run that the archive keeps."""
+EVAL_DIRS = ("eval", "eval_selected")
+"""Evaluation folders of a run (the final and the selected checkpoint's)."""
+EVAL_FILES = ("episodes.jsonl", "summary.json", "summary.md")
+"""Files kept from each evaluation folder (no video)."""
+
+
+def _copy_if_exists(src: Path, dst: Path) -> None:
+    if src.is_file():
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+
+
+def thin_metrics(src: Path, dst: Path, train_every: int) -> None:
+    """Copies ``metrics.jsonl`` keeping every record but ``train`` ones, of which one in
+    ``train_every`` (and the last). A torn last line (a killed run) is dropped."""
+    kept: list[str] = []
+    train: list[str] = []
+    for line in src.read_text().splitlines():
+        try:
+            kind = json.loads(line).get("kind")
+        except json.JSONDecodeError:
+            continue
+        if kind == "train":
+            train.append(line)
+            if (len(train) - 1) % train_every == 0:
+                kept.append(line)
+        else:
+            kept.append(line)
+    if train and (len(train) - 1) % train_every != 0:
+        kept.append(train[-1])  # the last train record: where the run ended
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(".jsonl.tmp")
+    tmp.write_text("\n".join(kept) + ("\n" if kept else ""))
+    tmp.replace(dst)
+
+
+def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
+    """Copies one run's records (module docstring) to ``dest`` (its run directory there)."""
+    run_dir, dest = Path(run_dir), Path(dest)
+    for name in RUN_FILES:
+        _copy_if_exists(run_dir / name, dest / name)
+    for folder in EVAL_DIRS:
+        for name in EVAL_FILES:
+            _copy_if_exists(run_dir / folder / name, dest / folder / name)
+    curve = run_dir / "curve"
+    if curve.is_dir():
+        for point in sorted(p for p in curve.iterdir() if p.is_dir()):
+            for name in EVAL_FILES:
+                _copy_if_exists(point / name, dest / "curve" / point.name / name)
+    if (run_dir / "metrics.jsonl").is_file():
+        thin_metrics(run_dir / "metrics.jsonl", dest / "metrics.jsonl", train_every)
+    return dest
+
+
+def archive_grid(out: Path, dest: Path, *, train_every: int = 5) -> list[Path]:
+    """Archives every finished run of the grid at ``out`` into ``dest``; returns their archive
+    directories. Unfinished runs (no ``eval/summary.json``) are left out.
+
+    Raises:
+        FileNotFoundError: ``out`` holds no ``runs/`` folder (not a grid directory).
+        ValueError: ``dest`` is ``out`` itself.
+    """
+    out, dest = Path(out), Path(dest)
+    if not (out / "runs").is_dir():
+        raise FileNotFoundError(f"{out} holds no runs/ folder: pass the --out of a grid run")
+    if dest.resolve() == out.resolve():
+        raise ValueError(f"archive destination {dest} is the grid itself: choose another folder")
+    archived = []
+    for run_dir in sorted(p for p in (out / "runs").iterdir() if p.is_dir()):
+        if (run_dir / "eval" / "summary.json").exists():
+            archived.append(
+                archive_run(run_dir, dest / "runs" / run_dir.name, train_every=train_every)
+            )
+    for name in ("grid_status.json",):
+        _copy_if_exists(out / name, dest / name)
+    return archived
