@@ -221,6 +221,14 @@ class TrainConfig:
     the train ratio). The same number of updates for the same env steps as the serial loop;
     the params lag and both sides' idle time are logged (kind "overlap"). Local (subprocess)
     collection only."""
+    async_eval: bool = False
+    """Run each evaluation during training (every eval_every updates) in a background thread
+    on a copy of the train state, while the learner goes on training: its episodes step an env
+    of their own in a worker process; its eval record (at the copy's update and env step),
+    its offer to the selected checkpoint and the learning curve land when it finishes. One at
+    a time: the learner waits at the next curve point if it still runs (logged, timings
+    "eval_wait"). An evaluation still running when the run is killed is lost. Needs
+    eval_every > 0; local (subprocess) collection only."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -268,6 +276,19 @@ class TrainConfig:
                 "it is not supported with --collector ray (the actors' collection and "
                 "evaluation are not paused for each other): use --collector subprocess with "
                 "--overlap, or --collector ray without it"
+            )
+        if self.async_eval and not self.schedule.eval_every:
+            raise ValueError(
+                "async_eval: --async-eval runs the evaluations during training in a background "
+                f"thread, but this run makes none (eval_every is 0 for preset {self.preset!r}): "
+                "pass --eval-every N (N > 0) with it, or leave --async-eval out"
+            )
+        if self.async_eval and self.collector == "ray":
+            raise ValueError(
+                "async_eval: --async-eval runs the evaluation during training beside the "
+                "learner's collection; with --collector ray the evaluation runs on the same "
+                "collector actors, which would then collect and evaluate at once: use "
+                "--collector subprocess with --async-eval, or --collector ray without it"
             )
         if self.ray_envs_per_actor < 1:
             raise ValueError(f"ray_envs_per_actor must be >= 1, got {self.ray_envs_per_actor}")

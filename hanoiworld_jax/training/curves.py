@@ -8,6 +8,28 @@
   ``seconds/train``, ``seconds/sample``, ``seconds/checkpoint``, ``seconds/eval``, this
   evaluation included; the record's ``time`` is the wall clock), and ``learning_curve.png``
   redrawn at once (watch it while the run trains).
+- :class:`AsyncCurveEvaluation` (``--async-eval``, opt-in): the same curve points off the
+  learner's critical path. At the curve point the learner copies the whole train state
+  (:func:`copy_state`: the train step donates its buffers) with the update, env step, key and
+  the ``seconds/<phase>`` so far, and a background thread runs the episodes on that copy, on
+  an env of its own in a spawned worker process (made once, closed with the run; never the
+  run's collector, which the learner or the ``--overlap`` collector thread steps, and pygame
+  does not render in two threads). The learner trains on; after each update it collects a
+  finished evaluation: the ``eval`` record at the snapshot's update and env step (its
+  ``seconds/*`` the snapshot's, so ``seconds/eval`` does not hold this evaluation yet, and
+  its ``time`` is when it was written: ``snapshot_time`` is the snapshot's), with ``async``
+  (1), ``eval_seconds`` (its episodes' seconds in the background) and ``eval_wait_s`` (what
+  the learner waited for it); then the selection offer of the snapshot's state and the
+  figure, all in the learner's thread. The same policy on the same parameters and seeds as
+  the synchronous evaluation, so the same episodes. One evaluation in flight at most: at the
+  next curve point the learner waits for the previous one (logged; ``timings["eval_wait"]``,
+  and ``timings["eval"]`` holds the learner's own share: the copy, the record, the selection
+  save, the figure). It is joined when the run closes (the end of training, before the final
+  and the selected checkpoint's evaluations; an error; Ctrl-C, a second one drops it), but
+  not before a checkpoint. An evaluation that raises is logged and dropped; the run goes on.
+  One still running when the process is killed is lost (no record, no offer); the
+  checkpoints are not affected, so ``--resume`` loses no completed update, and it evaluates
+  the point again when it resumes from a checkpoint before it.
 - :class:`ActionCounter`: counts the actions the collection policy takes (warm-up and
   exploring), one ``kind: "actions"`` record per collect phase: the stacked histogram of
   actions over training (``actions.png``).
@@ -20,8 +42,12 @@ Figures: :func:`plot_learning_curve`, :func:`plot_actions`, :func:`plot_reward_c
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
+import threading
 import time
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -107,18 +133,9 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
     """
     import jax
 
-    from hanoiworld_jax.training.run_eval import evaluate_agent
-
     cfg, sched, counters = run.cfg, run.sched, run.counters
     t0 = time.perf_counter()
-    num_actions = run.agent.action_spec.size
-    counting: dict[str, CountingEvalPolicy] = {}
-
-    def wrap(policy: Any) -> Any:
-        counting["policy"] = CountingEvalPolicy(policy, num_actions)
-        return counting["policy"]
-
-    summary = evaluate_agent(
+    summary, counts = _curve_episodes(
         cfg,
         run.agent,
         run.act_fn,
@@ -127,34 +144,19 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
         jax.random.fold_in(run.key_eval, counters.updates),
         out=run.run_dir / CURVE_DIR / f"update_{counters.updates:07d}",
         episodes=sched.curve_episodes,
-        seed=cfg.curve_seed,
-        video_episodes=0,
-        wrap=wrap,
         collection=run.collector,
-        params_version=counters.updates,
+        version=counters.updates,
     )
-    record: dict[str, Any] = {"updates": counters.updates, "episodes": summary["episodes"]}
-    for key in ("reward", "reward_paper", "reward_env", "collision_rate", "mean_speed", "length"):
-        stat = summary.get(key)
-        if isinstance(stat, dict):
-            record[key] = stat["mean"]
-    if run.agent.action_spec.discrete:
-        names = action_names(num_actions, cfg.task)
-        record.update(_fractions(counting["policy"].counts, names, "action/"))
+    record = _curve_record(cfg, run.agent, counters.updates, summary, counts)
     # The run's cumulative seconds per phase at this point (timings.json's keys, this
     # evaluation included): with the record's wall-clock "time", where the time went by then.
     record.update({f"seconds/{k}": v for k, v in run.timings.items()})
     record["seconds/eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
-    run.logger.write(counters.env_steps, record, kind="eval")
-    if getattr(run, "selection", None) is not None:
-        # Saved before the next train step donates the state's buffers.
-        run.selection.offer(run.state, {**record, "env_steps": counters.env_steps})
+    # Saved before the next train step donates the state's buffers.
+    _write_and_offer(run, record, counters.env_steps, run.state)
     seconds = time.perf_counter() - t0
     run.timings["eval"] = run.timings.get("eval", 0.0) + seconds
-    try:
-        plot_learning_curve(run.run_dir)
-    except Exception as err:  # a figure must never stop a run
-        log.warning("could not draw the learning curve: %s", err)
+    _redraw(run)
     log.info(
         "update %d, env step %d: held-out return %.2f (%.1f s)",
         counters.updates,
@@ -163,6 +165,385 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
         seconds,
     )
     return summary
+
+
+def _curve_episodes(
+    cfg: Any,
+    agent: Any,
+    act_fn: Any,
+    params: Any,
+    obs: Any,
+    key: Any,
+    *,
+    out: Path,
+    episodes: int,
+    collection: Any,
+    version: int,
+    env_factory: Any = None,
+) -> tuple[dict[str, Any], np.ndarray]:
+    """The curve point's episodes on the curve seeds (``curve/update_<n>/``): (the summary,
+    the counts [A] of the actions the greedy policy took). Reads nothing of the run but
+    what it is given, so it may run in a thread beside the learner."""
+    from hanoiworld_jax.training.run_eval import evaluate_agent
+
+    counting: dict[str, CountingEvalPolicy] = {}
+
+    def wrap(policy: Any) -> Any:
+        counting["policy"] = CountingEvalPolicy(policy, agent.action_spec.size)
+        return counting["policy"]
+
+    summary = evaluate_agent(
+        cfg,
+        agent,
+        act_fn,
+        params,
+        obs,
+        key,
+        out=out,
+        episodes=episodes,
+        seed=cfg.curve_seed,
+        video_episodes=0,
+        wrap=wrap,
+        collection=collection,
+        params_version=version,
+        env_factory=env_factory,
+    )
+    return summary, counting["policy"].counts
+
+
+def _curve_record(
+    cfg: Any, agent: Any, updates: int, summary: dict[str, Any], counts: np.ndarray
+) -> dict[str, Any]:
+    """The ``eval`` record of a curve point, without its ``seconds/<phase>`` fields."""
+    record: dict[str, Any] = {"updates": updates, "episodes": summary["episodes"]}
+    for key in ("reward", "reward_paper", "reward_env", "collision_rate", "mean_speed", "length"):
+        stat = summary.get(key)
+        if isinstance(stat, dict):
+            record[key] = stat["mean"]
+    if agent.action_spec.discrete:
+        names = action_names(agent.action_spec.size, cfg.task)
+        record.update(_fractions(counts, names, "action/"))
+    return record
+
+
+def _write_and_offer(run: Any, record: dict[str, Any], env_steps: int, state: Any) -> None:
+    """Writes the ``eval`` record at ``env_steps`` and offers ``state`` (the train state the
+    curve point evaluated) to the run's checkpoint selection."""
+    run.logger.write(env_steps, record, kind="eval")
+    if getattr(run, "selection", None) is not None:
+        run.selection.offer(state, {**record, "env_steps": env_steps})
+
+
+def _redraw(run: Any) -> None:
+    try:
+        plot_learning_curve(run.run_dir)
+    except Exception as err:  # a figure must never stop a run
+        log.warning("could not draw the learning curve: %s", err)
+
+
+# ---- asynchronous evaluation during training (--async-eval) ----------------------------------
+
+
+def copy_state(state: Any) -> Any:
+    """A copy of a train state in device buffers of its own, complete when this returns (the
+    next train step donates the state's buffers). One jitted call for all its arrays; other
+    leaves are kept as they are."""
+    import jax
+
+    leaves, treedef = jax.tree.flatten(state)
+    index = [i for i, leaf in enumerate(leaves) if isinstance(leaf, jax.Array)]
+    copies = _copy_arrays()([leaves[i] for i in index])
+    for i, leaf in zip(index, copies, strict=True):
+        leaves[i] = leaf
+    return jax.block_until_ready(jax.tree.unflatten(treedef, leaves))
+
+
+@functools.cache
+def _copy_arrays() -> Any:
+    import jax
+    import jax.numpy as jnp
+
+    return jax.jit(lambda arrays: [jnp.copy(a) for a in arrays])
+
+
+class WorkerEnv:
+    """An evaluation env in a spawned worker process, as ``run_episode`` steps it (``reset``,
+    ``step``). ``close`` keeps it for the next evaluation; :meth:`shutdown` ends the worker.
+
+    Args:
+        env_fn: builds the env in the worker (picklable, as the collector's ``env_fn``).
+        timeout_s: a reset or step the worker does not answer in this time fails the
+            evaluation (as the collector's workers).
+    """
+
+    def __init__(self, env_fn: Any, timeout_s: float | None = 120.0) -> None:
+        import multiprocessing as mp
+
+        from hanoiworld_jax.envs.collector import _SubprocessWorker
+
+        self._worker = _SubprocessWorker(env_fn, mp.get_context("spawn"), timeout_s)
+
+    def reset(self, *, seed: int | None = None) -> Any:
+        self._worker.send("reset", seed)
+        return self._worker.receive()
+
+    def step(self, action: Any) -> Any:
+        self._worker.send("step", action)
+        return self._worker.receive()
+
+    def close(self) -> None:
+        """Kept open: the next evaluation reuses the env (each episode is reset by its seed)."""
+
+    def shutdown(self) -> None:
+        self._worker.close()
+
+
+@dataclasses.dataclass
+class CurveSnapshot:
+    """What an asynchronous curve point evaluates and records, taken on the learner thread
+    at the curve point."""
+
+    updates: int
+    env_steps: int
+    state: Any
+    """A copy of the whole train state (:func:`copy_state`): evaluated, then offered to the
+    checkpoint selection."""
+    key: Any
+    """The evaluation policy's key, ``fold_in(key_eval, updates)`` (the synchronous one's)."""
+    timings: dict[str, float]
+    """The run's cumulative seconds per phase at the snapshot (the record's ``seconds/*``)."""
+    wall_time: float
+    """``time.time()`` at the snapshot (the record's ``snapshot_time``)."""
+
+
+@dataclasses.dataclass
+class _Job:
+    snapshot: CurveSnapshot
+    thread: threading.Thread | None = None
+    summary: dict[str, Any] | None = None
+    counts: np.ndarray | None = None
+    error: BaseException | None = None
+    traceback: str = ""
+    seconds: float = 0.0
+    """The evaluation's own wall seconds, in its thread."""
+    waited: float = 0.0
+    """Seconds the learner waited for it."""
+
+
+class AsyncCurveEvaluation:
+    """``--async-eval``: each curve point's episodes run in a background thread on a snapshot
+    of the train state while the learner trains (the module docstring's rules).
+
+    The thread only runs the episodes (:func:`_curve_episodes`, on an env of its own in a
+    worker process: never the run's collector); the learner thread, after each train update
+    (:meth:`poll`), at the next curve point (:meth:`start`) and at the run's close
+    (:meth:`close`), collects a finished one: it writes its ``eval`` record, offers the
+    snapshot's state to the checkpoint selection and redraws the learning curve, so all the
+    run's state changes on one thread.
+
+    Args:
+        run: the opened run (``timings["eval_wait"]`` is added to its timings).
+    """
+
+    def __init__(self, run: Any) -> None:
+        self._job: _Job | None = None
+        self._env: WorkerEnv | None = None
+        self._env_args: tuple[Any, ...] | None = None
+        self._obs = run.obs
+        run.timings.setdefault("eval_wait", 0.0)
+
+    @property
+    def in_flight(self) -> int | None:
+        """The update of the evaluation not yet collected (running or finished), or None."""
+        return None if self._job is None else self._job.snapshot.updates
+
+    def start(self, run: Any) -> None:
+        """The curve point of the run's current update: waits for (and collects) the one in
+        flight if there is one, snapshots the state and starts its episodes in a thread."""
+        import jax
+
+        counters = run.counters
+        if self._job is not None:
+            self._wait(
+                run,
+                f"update {counters.updates}: the evaluation of update "
+                f"{self._job.snapshot.updates} still runs; the learner waits for it (one "
+                "evaluation at a time: an --eval-every longer than an evaluation avoids this)",
+            )
+        t0 = time.perf_counter()
+        snapshot = CurveSnapshot(
+            updates=counters.updates,
+            env_steps=counters.env_steps,
+            state=None,
+            key=jax.random.fold_in(run.key_eval, counters.updates),
+            timings=dict(run.timings),
+            wall_time=time.time(),
+        )
+        snapshot.state = copy_state(run.state)
+        job = _Job(snapshot)
+        work = functools.partial(
+            self._work,
+            job,
+            run.cfg,
+            run.agent,
+            run.act_fn,
+            run.obs,
+            run.run_dir / CURVE_DIR / f"update_{counters.updates:07d}",
+            run.sched.curve_episodes,
+        )
+        job.thread = threading.Thread(target=work, name="curve-eval", daemon=True)
+        job.thread.start()
+        self._job = job
+        run.timings["eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
+
+    def _work(
+        self,
+        job: _Job,
+        cfg: Any,
+        agent: Any,
+        act_fn: Any,
+        obs: Any,
+        out: Path,
+        episodes: int,
+    ) -> None:
+        """The thread: the episodes only (nothing of the run is written or changed here)."""
+        t0 = time.perf_counter()
+        snapshot = job.snapshot
+        try:
+            job.summary, job.counts = _curve_episodes(
+                cfg,
+                agent,
+                act_fn,
+                snapshot.state.params,
+                obs,
+                snapshot.key,
+                out=out,
+                episodes=episodes,
+                collection=None,
+                version=snapshot.updates,
+                env_factory=self._env_factory,
+            )
+        except BaseException as err:  # noqa: BLE001 - handed to the learner, logged there
+            job.error = err
+            job.traceback = traceback.format_exc()
+        finally:
+            job.seconds = time.perf_counter() - t0
+
+    def _env_factory(self, task: str, *, reward: str, action: str, render: bool) -> WorkerEnv:
+        """The evaluation env, as ``make_task_env`` is called: made once in a worker process
+        (the first evaluation pays its start) and kept for the next ones."""
+        args = (task, reward, action, render)
+        if self._env is not None and self._env_args != args:
+            self._close_env()
+        if self._env is None:
+            from hanoiworld_jax.envs import make_task_env
+            from hanoiworld_jax.training.run_eval import eval_env_factory
+
+            base = eval_env_factory(self._obs)[0] or make_task_env
+            self._env = WorkerEnv(
+                functools.partial(base, task, reward=reward, action=action, render=render)
+            )
+            self._env_args = args
+        return self._env
+
+    def poll(self, run: Any) -> None:
+        """Collects the evaluation in flight if it has finished (never waits)."""
+        job = self._job
+        if job is not None and job.thread is not None and not job.thread.is_alive():
+            self._collect(run)
+
+    def join(self, run: Any) -> None:
+        """Waits for the evaluation in flight and collects it; a Ctrl-C while waiting drops
+        it (logged)."""
+        if self._job is None:
+            return
+        try:
+            self._wait(
+                run,
+                f"waiting for the evaluation during training of update "
+                f"{self._job.snapshot.updates} in flight before closing the run",
+            )
+        except KeyboardInterrupt:
+            log.warning(
+                "interrupted: the evaluation during training of update %d in flight is "
+                "dropped (no eval record, no selection offer)",
+                self._job.snapshot.updates,
+            )
+            self._job = None
+            self._close_env()  # its thread fails on the closed env, and ends
+
+    def close(self, run: Any) -> None:
+        """At the run's close: :meth:`join`, then ends the evaluation env's worker."""
+        try:
+            self.join(run)
+        finally:
+            self._close_env()
+
+    def _wait(self, run: Any, message: str) -> None:
+        job = self._job
+        assert job is not None and job.thread is not None
+        if job.thread.is_alive():
+            log.info(message)
+            t0 = time.perf_counter()
+            try:
+                while job.thread.is_alive():
+                    job.thread.join(timeout=0.1)  # a timeout, so that Ctrl-C interrupts
+            finally:
+                waited = time.perf_counter() - t0
+                job.waited += waited
+                run.timings["eval_wait"] = run.timings.get("eval_wait", 0.0) + waited
+        self._collect(run)
+
+    def _collect(self, run: Any) -> None:
+        """The finished evaluation's record, selection offer and figure (learner thread)."""
+        job, self._job = self._job, None
+        assert job is not None
+        snapshot = job.snapshot
+        if job.error is not None:
+            log.error(
+                "the evaluation during training of update %d failed and is dropped (no eval "
+                "record, no selection offer; the run goes on): %r\n%s",
+                snapshot.updates,
+                job.error,
+                job.traceback,
+            )
+            self._close_env()  # the next evaluation starts a fresh env
+            return
+        t0 = time.perf_counter()
+        assert job.summary is not None and job.counts is not None
+        record = _curve_record(run.cfg, run.agent, snapshot.updates, job.summary, job.counts)
+        # The seconds per phase as they were at the snapshot, its update and env step: the
+        # point is the state's, not the moment its evaluation finished.
+        record.update({f"seconds/{k}": v for k, v in snapshot.timings.items()})
+        record.update(
+            {
+                "async": True,
+                "eval_seconds": job.seconds,
+                "eval_wait_s": job.waited,
+                "snapshot_time": snapshot.wall_time,
+            }
+        )
+        _write_and_offer(run, record, snapshot.env_steps, snapshot.state)
+        _redraw(run)
+        run.timings["eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
+        log.info(
+            "update %d, env step %d: held-out return %.2f (%.1f s in the background, the "
+            "learner waited %.1f s; collected at update %d)",
+            snapshot.updates,
+            snapshot.env_steps,
+            record.get("reward", float("nan")),
+            job.seconds,
+            job.waited,
+            run.counters.updates,
+        )
+
+    def _close_env(self) -> None:
+        env, self._env, self._env_args = self._env, None, None
+        if env is not None:
+            try:
+                env.shutdown()
+            except Exception as err:  # noqa: BLE001 - a broken worker may fail to close
+                log.debug("while closing the evaluation env: %s", err)
 
 
 def log_collect_actions(run: Any, counts: np.ndarray, source: str) -> None:

@@ -9,7 +9,12 @@
    policy; training up to the number of updates the train ratio allows so far, with a
    checkpoint every ``checkpoint_every`` updates. :meth:`Run.save` at the end (and on Ctrl-C).
    With ``--overlap`` the two run at once (:mod:`hanoiworld_jax.training.overlap`): a collector
-   thread steps the envs while this thread trains, under the same train ratio.
+   thread steps the envs while this thread trains, under the same train ratio. Every
+   ``eval_every`` updates a point of the learning curve
+   (:func:`~hanoiworld_jax.training.curves.evaluate_during_training`); with ``--async-eval``
+   its episodes run in a background thread on a copy of the train state while this thread
+   trains on, and its record lands when it finishes
+   (:class:`~hanoiworld_jax.training.curves.AsyncCurveEvaluation`).
 4. :func:`evaluate_agent` on held-out seeds and the run report.
 
 The run directory survives damage (README, "Reliability"): one writer at a time
@@ -119,6 +124,10 @@ class Run:
     selection: Any = None
     """The run's :class:`~hanoiworld_jax.training.selection.CurveSelection` (None when it makes
     no evaluation during training)."""
+    curve_eval: Any = None
+    """``--async-eval``: the run's
+    :class:`~hanoiworld_jax.training.curves.AsyncCurveEvaluation` (None: the evaluations
+    during training run in the learner's thread)."""
     timings: dict[str, float] = dataclasses.field(
         default_factory=lambda: {
             "collect": 0.0,
@@ -257,7 +266,9 @@ class Run:
             self.logger.write(update, values, kind="train")
 
     def close(self, quiet: bool = False, collector: bool = True) -> None:
-        """Closes the progress bar, collector, checkpointer and logger (timings logged).
+        """Closes the progress bar, collector, checkpointer and logger (timings logged);
+        first, with ``--async-eval``, joins the evaluation in flight (its record and selection
+        offer land) and ends its env's worker.
 
         Args:
             quiet: an error is already on its way out (a failed write): failures to close are
@@ -266,6 +277,9 @@ class Run:
                 runs on it, e.g. on Ray collector actors; the caller closes it after).
         """
         steps = [
+            # First: the evaluation in flight writes its record and offers its state to the
+            # selection, which close after it.
+            lambda: self.curve_eval is not None and self.curve_eval.close(self),
             lambda: self.bar is not None and self.bar.close(),
             self.collector.close if collector else (lambda: None),
             self.checkpointer.close,
@@ -571,7 +585,7 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
             unit="step",
             desc=f"{cfg.agent}/{cfg.task}",
         )
-    return Run(
+    run = Run(
         cfg=cfg,
         sched=sched,
         run_dir=run_dir,
@@ -592,6 +606,11 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         bar=bar,
         selection=CurveSelection(run_dir) if sched.eval_every else None,
     )
+    if cfg.async_eval and sched.eval_every:
+        from hanoiworld_jax.training.curves import AsyncCurveEvaluation
+
+        run.curve_eval = AsyncCurveEvaluation(run)
+    return run
 
 
 def make_collection(
@@ -795,7 +814,12 @@ def train_update(
         if before_eval is not None:
             before_eval()
         run.flush_metrics()
-        evaluate_during_training(run)
+        if run.curve_eval is not None:
+            run.curve_eval.start(run)  # --async-eval: a snapshot, its episodes in a thread
+        else:
+            evaluate_during_training(run)
+    elif run.curve_eval is not None:
+        run.curve_eval.poll(run)  # the one in flight, if it has finished
 
 
 def show_progress(run: Run) -> None:
@@ -914,6 +938,12 @@ def _train_opened(run: Run) -> dict[str, Any]:
             log.warning("interrupted: saving a checkpoint before exiting")
             run.flush_metrics()
             run.save()
+            if run.curve_eval is not None and run.curve_eval.in_flight is not None:
+                _say(
+                    "interrupted: finishing the evaluation during training of update "
+                    f"{run.curve_eval.in_flight} in flight before exiting; Ctrl-C again to "
+                    "drop it"
+                )
     except BaseException as err:
         run.close(quiet=True)
         failure = _storage_failure(run, err) if isinstance(err, OSError) else None

@@ -53,6 +53,7 @@ def evaluate_agent(
     wrap: Callable[[Any], Any] | None = None,
     collection: Any = None,
     params_version: int = 0,
+    env_factory: Callable[..., Any] | None = None,
 ) -> dict[str, Any]:
     """Greedy-policy evaluation on held-out seeds through the common harness.
 
@@ -64,11 +65,15 @@ def evaluate_agent(
         collection: the run's collection backend; one with an ``evaluate`` method (Ray
             collector actors) runs the episodes, the records the same as here.
         params_version: the parameters' version (update count) for such a backend.
+        env_factory: builds the env of the local episodes, called as ``make_task_env`` is
+            (default: the observation's, :func:`eval_env_factory`); the asynchronous
+            evaluation during training passes one whose env lives in a worker process.
     """
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
     sched = cfg.schedule
-    env_factory, needs_frames = eval_env_factory(obs)
+    default_factory, needs_frames = eval_env_factory(obs)
+    env_factory = default_factory if env_factory is None else env_factory
     eval_cfg = EvalConfig(
         task=cfg.task,
         policy=cfg.agent_name,
