@@ -241,7 +241,13 @@ def summarize(out: Path, bar: Any) -> dict[str, Any]:
     run_dir = out / RUN_DIR
     metrics = read_metrics(run_dir / "metrics.jsonl")
     start, encoder_s = state["train_start"], float(state["encoder_s"])
-    curve = [{**r, "wall_s": encoder_s + r["time"] - start} for r in metrics if r["kind"] == "eval"]
+    # An --async-eval record is written when its evaluation finished, after the state it
+    # evaluated existed: its wall time is the snapshot's (snapshot_time), the driver's own.
+    curve = [
+        {**r, "wall_s": encoder_s + r.get("snapshot_time", r["time"]) - start}
+        for r in metrics
+        if r["kind"] == "eval"
+    ]
     found = time_to_floor(curve, bar)
     floor = next(
         (

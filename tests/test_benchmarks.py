@@ -324,3 +324,7 @@ def test_bench_time_to_floor__summarize_splits_the_wall_time(tmp_path):
         "collision_rate": 0.05,
         "reward_paper": bar.reward_paper,
     }
+    # --async-eval: the record lands after its evaluation; the driver existed at the snapshot.
+    records[2] = {**records[2], "time": start + 75.0, "snapshot_time": start + 55.0}
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert bench.summarize(out, bar)["wall_s_to_floor"] == pytest.approx(30.0 + 55.0)
