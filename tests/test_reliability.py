@@ -446,3 +446,34 @@ def test_queue__old_untagged_file_still_loads(tmp_path):
     np.savez(tmp_path / "old.npz", **arrays, count=queue._count, meta=np.array(json.dumps(meta)))
     loaded = TransitionQueue.load(tmp_path / "old.npz")
     assert len(loaded) == 0 and loaded.saved_with is None
+
+
+def test_train__serial_ctrl_c_in_a_collect_chunk_saves_a_queue_that_holds_its_counted_steps(
+    run_copy, monkeypatch
+):
+    added = {"n": 0}
+    add_batch = TransitionQueue.add_batch
+
+    def interrupting(self, steps, streams=None):
+        add_batch(self, steps, streams)
+        added["n"] += 1
+        if added["n"] == 13:  # resumed at env step 60: the chunk 70-80 has stored 3 steps
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(TransitionQueue, "add_batch", interrupting)
+    # checkpoint_every 3: update 25 (after the chunk 60-70) is not on disk when Ctrl-C comes.
+    with pytest.raises(KeyboardInterrupt):
+        train(config(run_copy, env_steps=100, checkpoint_every=3, resume=True))
+    queue = TransitionQueue.load(run_copy / "replay" / "25.npz")
+    assert queue.saved_with == {"updates": 25, "env_steps": 73}
+    assert queue.num_steps_added == 73  # without the count: 73 stored against 70 counted
+    monkeypatch.undo()
+    from hanoiworld_jax.training import loop, report
+
+    monkeypatch.setattr(loop, "reward_calibration", lambda run: None)
+    monkeypatch.setattr(report, "write_run_report", lambda *args: None)
+    train(config(run_copy, env_steps=100, checkpoint_every=3, resume=True))
+    timings = json.loads((run_copy / "timings.json").read_text())
+    assert timings["updates"] == 40 and timings["env_steps"] == 100
+    steps = [r["step"] for r in read_metrics(run_copy / "metrics.jsonl", kind="train")]
+    assert steps == list(range(1, 41))

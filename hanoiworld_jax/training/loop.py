@@ -675,10 +675,30 @@ def collect_phase(run: Run) -> None:
     logged, and so are episodes lost with an env, a worker or a collector actor."""
     t0 = time.perf_counter()
     spec, calls = chunk_plan(run)
-    result = run.collector.collect(
-        spec, run.state.params, calls, params_version=run.counters.updates
-    )
+    try:
+        result = run.collector.collect(
+            spec, run.state.params, calls, params_version=run.counters.updates
+        )
+    except KeyboardInterrupt:
+        count_interrupted_chunk(run, time.perf_counter() - t0)
+        raise
     record_chunk(run, spec, calls, result, time.perf_counter() - t0)
+
+
+def count_interrupted_chunk(run: Run, seconds: float) -> None:
+    """Ctrl-C in the middle of a serial collect chunk: the steps it already put into the queue
+    are counted (``env_steps`` = the queue's ``num_steps_added``), so that the checkpoint saved
+    on the way out pairs with a queue that holds exactly the steps its counters say. The
+    chunk's unfinished episodes are not logged (as at any chunk boundary, the resumed run
+    starts new ones)."""
+    stored = run.queue.num_steps_added
+    extra = stored - run.counters.env_steps
+    if extra > 0:
+        run.counters.env_steps = stored
+        run.timings["collect"] += seconds
+        log.warning(
+            "interrupted during a collect chunk: counting the %d env steps it stored", extra
+        )
 
 
 def chunk_plan(run: Run) -> tuple[PolicySpec, int]:
