@@ -25,6 +25,10 @@ from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.training import TrainConfig, curves, train
 from hanoiworld_jax.training.selection import CurveSelection
 
+# One worker for the module (pyproject's --dist loadgroup): its two training runs are a module
+# fixture, which each xdist worker would otherwise train again.
+pytestmark = pytest.mark.xdist_group("async_eval")
+
 EVAL_EVERY = 4
 """Curve points at updates 4 and 8 of 10: the last one is still in flight when training ends."""
 COMPARED = ("updates", "step", "episodes", "reward", "reward_paper", "reward_env",
