@@ -284,7 +284,9 @@ def train_config(spec: RunSpec, budget: Budget, out: Path, encoder: Path | None 
 
 
 def is_done(spec: RunSpec, out: Path) -> bool:
-    return (spec.run_dir(out) / "eval" / "summary.json").exists()
+    from hanoiworld_jax.archive import is_finished
+
+    return is_finished(spec.run_dir(out))
 
 
 def _run_one(
