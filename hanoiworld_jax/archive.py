@@ -28,12 +28,6 @@ EVAL_FILES = ("episodes.jsonl", "summary.json", "summary.md")
 """Files kept from each evaluation folder (no video)."""
 
 
-def is_finished(run_dir: Path) -> bool:
-    """Whether a run directory holds a finished run: its final evaluation's summary exists
-    (what a grid skips, :func:`hanoiworld_jax.grid.is_done`)."""
-    return (Path(run_dir) / "eval" / "summary.json").exists()
-
-
 def _copy_if_exists(src: Path, dst: Path) -> None:
     if src.is_file():
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -97,7 +91,7 @@ def archive_grid(out: Path, dest: Path, *, train_every: int = 5) -> list[Path]:
         raise ValueError(f"archive destination {dest} is the grid itself: choose another folder")
     archived = []
     for run_dir in sorted(p for p in (out / "runs").iterdir() if p.is_dir()):
-        if is_finished(run_dir):
+        if (run_dir / "eval" / "summary.json").exists():
             archived.append(
                 archive_run(run_dir, dest / "runs" / run_dir.name, train_every=train_every)
             )

@@ -284,9 +284,7 @@ def train_config(spec: RunSpec, budget: Budget, out: Path, encoder: Path | None 
 
 
 def is_done(spec: RunSpec, out: Path) -> bool:
-    from hanoiworld_jax.archive import is_finished
-
-    return is_finished(spec.run_dir(out))
+    return (spec.run_dir(out) / "eval" / "summary.json").exists()
 
 
 def _run_one(
