@@ -1,15 +1,18 @@
 """How fast can the world model fit the reward? World-model-only training on a run's replay.
 
 A run's learning curve mixes three things: what replay holds, how fast the world model learns
-the reward and the crashes from it, and what the actor makes of that. This takes the first
-away: it trains fresh world models of the run's agent (RSSM agents: ``hanoiworld``,
+the reward and the crashes from it, and what the actor makes of that. This isolates the
+second: it trains fresh world models of the run's agent (RSSM agents: ``hanoiworld``,
 ``dreamerv3``, the kinematics control) on the run's saved replay with the actor-critic left out,
 at one or more world-model learning rates, and measures the reward head every ``--every``
 updates on steps it did not train on:
 
 - ``corr``: correlation of the reward head's mean with the observed reward;
-- ``terminal``: its mean prediction at terminal (crash) steps, against ``observed_terminal``;
-- ``other``: its mean prediction at the other steps, against ``observed_other``.
+- ``terminal``: its mean prediction at terminal (crash) steps (the observed mean is printed
+  beside it);
+- ``other``: its mean prediction at the other steps, likewise;
+- ``cont_terminal``, ``cont_other``: the continue head's mean probability there (imagination
+  sees an episode end only where ``cont_terminal`` is near 0).
 
 Held-out steps: the last ``--heldout-fraction`` of each replay stream (time split: later
 episodes), or every step of another run's replay with ``--heldout-run`` (same observation; a
@@ -106,9 +109,11 @@ def fit(
     updates: int,
     every: int,
     seed: int,
+    terminal_fraction: float = 0.0,
 ) -> list[dict[str, float]]:
     """Trains a fresh world model (lr ``lr``) for ``updates`` updates of the agent's batch shape
-    on ``train``; every ``every`` updates, the reward head on the ``heldout`` batch."""
+    on ``train`` (``terminal_fraction``: as the run option, the share of windows drawn around a
+    terminal step); every ``every`` updates, the reward and continue heads on ``heldout``."""
     wm_cfg = dataclasses.replace(agent.cfg.world_model, lr=lr)
     agent = dataclasses.replace(agent, cfg=dataclasses.replace(agent.cfg, world_model=wm_cfg))
     state = wma.init_state(agent, jax.random.PRNGKey(seed))
@@ -132,18 +137,22 @@ def fit(
     batch_size, seq_len = agent.cfg.batch_size, agent.cfg.seq_len
     for update in range(1, updates + 1):
         key, key_step = jax.random.split(key)
-        batch = obs.to_batch(train.sample(batch_size, seq_len))
+        batch = obs.to_batch(train.sample(batch_size, seq_len, terminal_fraction))
         params, opt_state, metrics = step(params, opt_state, batch, key_step)
         if update % every and update != updates:
             continue
         out = predict({"world_model": params}, heldout, jax.random.PRNGKey(seed + 2))
         predicted = np.asarray(out["reward"], np.float64).ravel()
+        cont = np.asarray(out["cont"], np.float64).ravel()
         row = {
             "lr": lr,
+            "terminal_fraction": terminal_fraction,
             "update": update,
             "corr": float(np.corrcoef(predicted, observed)[0, 1]) if predicted.std() else 0.0,
             "terminal": float(predicted[terminal].mean()) if terminal.any() else float("nan"),
             "other": float(predicted[~terminal].mean()),
+            "cont_terminal": float(cont[terminal].mean()) if terminal.any() else float("nan"),
+            "cont_other": float(cont[~terminal].mean()),
             "train_reward_loss": float(metrics["loss/reward"]),
             "seconds": round(time.perf_counter() - t0, 1),
         }
@@ -151,8 +160,9 @@ def fit(
         print(
             f"lr {lr:g} update {update:5d}: corr {row['corr']:+.3f}, terminal "
             f"{row['terminal']:+.2f} (observed {observed[terminal].mean():+.2f}), other "
-            f"{row['other']:+.2f} (observed {observed[~terminal].mean():+.2f}), train reward "
-            f"loss {row['train_reward_loss']:.3f}, {row['seconds']:.0f} s",
+            f"{row['other']:+.2f} (observed {observed[~terminal].mean():+.2f}), continue "
+            f"{row['cont_terminal']:.2f} at terminal steps, {row['cont_other']:.3f} elsewhere, "
+            f"train reward loss {row['train_reward_loss']:.3f}, {row['seconds']:.0f} s",
             flush=True,
         )
     return rows
@@ -187,6 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="hold out another run's whole replay instead (same observation)",
     )
+    parser.add_argument(
+        "--terminal-fraction",
+        type=float,
+        default=0.0,
+        help="share of train windows drawn around a crash (as `train`'s option)",
+    )
     parser.add_argument("--windows", type=int, default=64, help="held-out windows measured")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
@@ -195,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--updates and --every must be >= 1")
     if not 0.0 < args.heldout_fraction < 1.0:
         parser.error(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
+    if not 0.0 <= args.terminal_fraction <= 1.0:
+        parser.error(f"--terminal-fraction must be in [0, 1], got {args.terminal_fraction}")
     if any(lr <= 0 for lr in args.lr):
         parser.error(f"--lr values must be > 0, got {args.lr}")
     agent, obs, queue = load_run(args.run_dir)
@@ -210,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for lr in args.lr:
         rows += fit(agent, obs, train, heldout, lr=lr, updates=args.updates, every=args.every,
-                    seed=args.seed)  # fmt: skip
+                    seed=args.seed, terminal_fraction=args.terminal_fraction)  # fmt: skip
     if args.out is not None:
         args.out.write_text(json.dumps({"run_dir": str(args.run_dir), "rows": rows}, indent=1))
     return 0
