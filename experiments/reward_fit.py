@@ -44,8 +44,8 @@ from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.run_eval import train_config_from_json
 
 
-def load_run(run_dir: Path) -> tuple[Any, Observation, TransitionQueue]:
-    """The run's agent, observation and saved replay (``replay.npz``).
+def load_run(run_dir: Path) -> tuple[Any, Observation, TransitionQueue, str | None]:
+    """The run's agent, observation, saved replay (``replay.npz``) and encoder bundle path.
 
     Raises:
         SystemExit: not a run directory, no saved replay, or not an RSSM agent.
@@ -65,7 +65,7 @@ def load_run(run_dir: Path) -> tuple[Any, Observation, TransitionQueue]:
             f"{run_dir} is a {cfg.agent} run: this fits the RSSM agents' reward head "
             "(hanoiworld, dreamerv3, --obs kinematics)"
         )
-    return agent, obs, TransitionQueue.load(run_dir / "replay.npz")
+    return agent, obs, TransitionQueue.load(run_dir / "replay.npz"), saved.get("encoder_bundle")
 
 
 def split_by_time(
@@ -74,27 +74,25 @@ def split_by_time(
     """(train, held-out) queues: each stream's last ``fraction`` of stored steps held out.
 
     The held-out part's first step is marked ``is_first`` (the RSSM starts afresh there)."""
-    spec = {k: v for k, v in queue.spec.items()}
-    parts = []
     sizes = queue.stream_sizes()
     cut = [int(round(n * (1.0 - fraction))) for n in sizes]
+    parts = []
     for lo, name in ((True, "train"), (False, "held-out")):
         lengths = [c if lo else n - c for c, n in zip(cut, sizes, strict=True)]
-        capacity = max(max(lengths), 1) * queue.num_streams
-        part = TransitionQueue(capacity, queue.num_streams, spec, 0)
-        for stream in range(queue.num_streams):
-            steps = queue.read_stream(stream)
-            rows = slice(0, cut[stream]) if lo else slice(cut[stream], sizes[stream])
-            steps = {k: v[rows] for k, v in steps.items()}
-            if not lo and len(steps["reward"]):
-                steps["is_first"][0] = True
-            for i in range(len(steps["reward"])):
-                part.add({k: v[i] for k, v in steps.items()}, stream)
         if min(lengths) < 2:
             raise SystemExit(
                 f"the {name} split has a stream of {min(lengths)} steps: change "
                 "--heldout-fraction or pass --heldout-run"
             )
+        part = TransitionQueue(max(lengths) * queue.num_streams, queue.num_streams, queue.spec, 0)
+        for stream in range(queue.num_streams):
+            steps = queue.read_stream(stream)
+            rows = slice(0, cut[stream]) if lo else slice(cut[stream], sizes[stream])
+            steps = {k: v[rows] for k, v in steps.items()}
+            if not lo:
+                steps["is_first"][0] = True
+            for i in range(len(steps["reward"])):
+                part.add({k: v[i] for k, v in steps.items()}, stream)
         parts.append(part)
     return parts[0], parts[1]
 
@@ -122,6 +120,8 @@ def fit(
     @jax.jit
     def step(params, opt_state, batch, key):
         def loss(p):
+            # The train step's own world-model loss (L_model of eq:L_pred, eq:L_dyn, eq:L_rep),
+            # so the fit is the train step's first half exactly, with no actor-critic after it.
             return wma._world_model_loss(agent, p, batch, key)
 
         (_, (_, metrics)), grads = jax.value_and_grad(loss, has_aux=True)(params)
@@ -168,11 +168,6 @@ def fit(
     return rows
 
 
-def heldout_batch(queue: TransitionQueue, windows: int, seq_len: int, obs: Observation) -> dict:
-    """A batch of ``windows`` windows, drawn once: every lr is measured on the same steps."""
-    return obs.to_batch(queue.sample(windows, seq_len))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run-dir", type=Path, required=True, help="a train run with replay.npz")
@@ -215,13 +210,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--terminal-fraction must be in [0, 1], got {args.terminal_fraction}")
     if any(lr <= 0 for lr in args.lr):
         parser.error(f"--lr values must be > 0, got {args.lr}")
-    agent, obs, queue = load_run(args.run_dir)
+    agent, obs, queue, bundle = load_run(args.run_dir)
     if args.heldout_run is not None:
-        _, _, heldout_queue = load_run(args.heldout_run)
+        _, _, heldout_queue, heldout_bundle = load_run(args.heldout_run)
+        if heldout_queue.spec != queue.spec or heldout_bundle != bundle:
+            raise SystemExit(
+                f"--heldout-run {args.heldout_run} observes differently from --run-dir "
+                f"(replay {heldout_queue.spec} with encoder {heldout_bundle}, against "
+                f"{queue.spec} with {bundle}): pass a run of the same observation and encoder"
+            )
         train = queue
     else:
         train, heldout_queue = split_by_time(queue, args.heldout_fraction)
-    heldout = heldout_batch(heldout_queue, args.windows, agent.cfg.seq_len, obs)
+    # Drawn once: every learning rate is measured on the same held-out steps.
+    heldout = obs.to_batch(heldout_queue.sample(args.windows, agent.cfg.seq_len))
     terminal = int(heldout["is_terminal"].sum())
     print(f"train {len(train)} steps; held-out {args.windows} x {agent.cfg.seq_len} steps "
           f"({terminal} terminal)", flush=True)  # fmt: skip

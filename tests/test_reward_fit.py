@@ -81,3 +81,13 @@ def test_reward_fit__a_learning_rate_fits_the_reward_and_a_dead_one_does_not(run
 def test_reward_fit__refuses_a_directory_without_a_replay(tmp_path):
     with pytest.raises(SystemExit, match="no config.json"):
         _script().main(["--run-dir", str(tmp_path)])
+
+
+def test_reward_fit__refuses_a_heldout_run_of_another_observation(run_dir, tmp_path):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "replay.npz").symlink_to(run_dir / "replay.npz")
+    saved = json.loads((run_dir / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**saved, "encoder_bundle": "elsewhere"}))
+    with pytest.raises(SystemExit, match="observes differently"):
+        _script().main(["--run-dir", str(run_dir), "--heldout-run", str(other)])
