@@ -100,15 +100,20 @@ def test_budgets__paper_uses_the_papers_step_budgets():
     spec = grid.RunSpec("hanoiworld", "highway-fast", 0)
     long_agent = grid.train_config(spec, grid.BUDGETS["long"], Path("g")).agent_settings()
     quick_agent = grid.train_config(spec, grid.BUDGETS["quick"], Path("g")).agent_settings()
-    assert long_agent.world_model.lr == 3e-4 and quick_agent.world_model.lr == 1e-4
-    assert dataclasses.replace(long_agent.world_model, lr=1e-4) == quick_agent.world_model
+    assert long_agent.world_model.lr == 3e-4 and quick_agent.world_model.lr == 1e-3
+    assert dataclasses.replace(long_agent.world_model, lr=1e-3) == quick_agent.world_model
     assert long_agent.actor_critic == quick_agent.actor_critic
     # long's curve selects its checkpoint: twice quick's curve episodes, the rest quick's.
     long_run, quick_run = RUN_PRESETS["long"], RUN_PRESETS["quick"]
     assert long_run.curve_episodes == 10 and quick_run.curve_episodes == 5
     assert (
         dataclasses.replace(
-            long_run, agent_size="quick", env_steps=4000, train_ratio=128.0, curve_episodes=5
+            long_run,
+            agent_size="quick",
+            env_steps=4000,
+            train_ratio=128.0,
+            curve_episodes=5,
+            terminal_fraction=0.5,
         )
         == quick_run
     )

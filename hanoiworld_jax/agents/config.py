@@ -220,18 +220,23 @@ PRESETS: dict[str, AgentConfig] = {
     # ~1700 updates to learn a one-step bandit with a reward gap of 1 (174 at 3e-4;
     # tests/agents/test_actor_critic_learns.py), and the quick budget's 875 updates left its
     # entropy at 1.607 of ln 5 = 1.609 on highway-fast (README, "Deviations from the paper").
+    # World model at 1e-3, not 1e-4: at 1e-4 its reward head was still constant after the quick
+    # budget's 875 updates (held-out correlation 0.08 with the observed reward on a highway-fast
+    # replay, crash steps -5 -> +0.27), at 1e-3 it followed the reward (0.74, -5 -> -2.84;
+    # experiments/reward_fit.py, README "Deviations from the paper").
     "quick": AgentConfig(
-        world_model=WorldModelConfig(deter=256, hidden=128, stoch=16, classes=16, units=128),
+        world_model=WorldModelConfig(
+            deter=256, hidden=128, stoch=16, classes=16, units=128, lr=1e-3
+        ),
         actor_critic=ActorCriticConfig(units=128, actor_lr=3e-4, critic_lr=3e-4),
         batch_size=16,
         seq_len=32,
     ),
     "paper": AgentConfig(),
 }
-# ``long``: the quick networks with the world model at lr 3e-4 instead of 1e-4, for the
-# ``long`` run preset's 3750 updates. At 1e-4 the quick reward head was still constant after
-# 875 updates (correlation 0.08 with the observed reward on replay, README "Deviations"); at
-# 3e-4 with the separate action layer highway-fast's held-out curve left the idle floor.
+# ``long``: the quick networks with the world model at lr 3e-4, for the ``long`` run preset's
+# 3750 updates (measured when quick's was 1e-4: at 3e-4 with the separate action layer
+# highway-fast's held-out curve left the idle floor; long has not been rerun at 1e-3).
 PRESETS["long"] = dataclasses.replace(
     PRESETS["quick"],
     world_model=dataclasses.replace(PRESETS["quick"].world_model, lr=3e-4),

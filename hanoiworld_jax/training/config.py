@@ -98,6 +98,11 @@ RUN_PRESETS: dict[str, RunPreset] = {
         log_every=10,
         eval_every=250,
         curve_episodes=5,
+        # Half of each batch's windows hold a crash: with the world model at lr 1e-3 the heads
+        # then know the crash when it happens (highway-fast seed 0: reward -5 -> -4.85, continue
+        # 0.01 at crash steps) where uniform windows left the continue head at 0.42 there and
+        # the actor drove into the car ahead (README, "Deviations from the paper").
+        terminal_fraction=0.5,
     ),
     "paper": RunPreset(
         agent_size="paper",
@@ -120,8 +125,14 @@ RUN_PRESETS: dict[str, RunPreset] = {
 # by the 27 min of quick at --train-ratio 512, 3500 updates, plus the extra env steps and evals).
 # 10 curve episodes, not 5: the curve selects the checkpoint (training.selection), and 5
 # episodes tell a collision rate of 0 from 0.2 only.
+# Uniform replay (terminal_fraction 0), as long was measured.
 RUN_PRESETS["long"] = dataclasses.replace(
-    RUN_PRESETS["quick"], agent_size="long", env_steps=8000, train_ratio=256.0, curve_episodes=10
+    RUN_PRESETS["quick"],
+    agent_size="long",
+    env_steps=8000,
+    train_ratio=256.0,
+    curve_episodes=10,
+    terminal_fraction=0.0,
 )
 
 
