@@ -195,7 +195,8 @@ def run_episode(
     while not (terminated or truncated):
         action = policy.act(obs, env)
         obs, reward, terminated, truncated, info = env.step(action)
-        length += 1
+        # An agent with an action repeat (envs.repeat) takes several task steps per call.
+        length += int(info.get("task_steps", 1))
         step_return += float(reward)
         present &= set(info)
         for key in summed.keys() & present:

@@ -409,3 +409,45 @@ def test_build_agent__user_loss_terms_and_the_vqvae_refusal(tmp_path):
     cfg = dataclasses.replace(cfg, agent="vqvae")
     with pytest.raises(ValueError, match="no loss registry"):
         build_agent(cfg, setup_observation(cfg), world_model_losses=term)
+
+
+def test_train__action_repeat_reaches_collection_and_evaluation(tmp_path, bundle, monkeypatch):
+    """--action-repeat 2: the collector's envs and the final evaluation's env repeat each
+    action (the evaluation's episode length counts task steps), and config.json records it."""
+    from hanoiworld_jax.envs import repeat as repeat_module
+    from hanoiworld_jax.training import loop
+
+    made = {}
+    make_collection = loop.make_collection
+
+    def spy_collection(cfg, obs, agent, act_fn, queue, env_fn, **kwargs):
+        made["env_fn"] = env_fn
+        return make_collection(cfg, obs, agent, act_fn, queue, env_fn, **kwargs)
+
+    steps = []
+    step = repeat_module.ActionRepeat.step
+
+    def spy_step(self, action):
+        result = step(self, action)
+        steps.append((id(self), result[4]["task_steps"]))
+        return result
+
+    monkeypatch.setattr(loop, "make_collection", spy_collection)
+    monkeypatch.setattr(repeat_module.ActionRepeat, "step", spy_step)
+    run_dir = tmp_path / "run"
+    train(debug_config(run_dir, bundle, env_steps=40, action_repeat=2))
+    assert made["env_fn"].keywords["action_repeat"] == 2
+    assert isinstance(made["env_fn"](), repeat_module.ActionRepeat)
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["train"]["action_repeat"] == 2
+    (record,) = [json.loads(line) for line in (run_dir / "eval" / "episodes.jsonl").open()]
+    # The final evaluation ran in this process on an env of its own (the last one stepped),
+    # through the wrapper: two task steps a call, the last call one or two.
+    final = [n for env, n in steps if env == steps[-1][0]]
+    assert set(final[:-1]) == {2} and final[-1] in (1, 2)
+    assert record["length"] == sum(final)
+    # `hanoiworld evaluate --run-dir` rebuilds the run's repeat from config.json.
+    steps.clear()
+    evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=100_000, out=tmp_path / "again"))
+    (again,) = [json.loads(line) for line in (tmp_path / "again" / "episodes.jsonl").open()]
+    assert {n for _, n in steps[:-1]} == {2} and again["length"] == sum(n for _, n in steps)

@@ -53,9 +53,11 @@ from hanoiworld_jax.envs.external import (  # noqa: E402
     make_task_env,
     resolve_task,
 )
+from hanoiworld_jax.envs.repeat import ActionRepeat, make_agent_env  # noqa: E402
 
 __all__ = [
     "ACTION_NAMES",
+    "ActionRepeat",
     "HIGHWAY_REWARD",
     "MERGE_REWARD",
     "ROUNDABOUT_REWARD",
@@ -76,6 +78,7 @@ __all__ = [
     "ensure_offscreen_video",
     "get_task",
     "gymnasium_id",
+    "make_agent_env",
     "make_env",
     "make_scripted_policy",
     "make_task_env",

@@ -191,6 +191,12 @@ class TrainConfig:
     terminal_fraction: float | None = None
     """Override the preset's share of each replayed batch's windows that hold a terminal
     step (crash-window oversampling, in [0, 1])."""
+    action_repeat: int = 1
+    """Task steps per agent decision (envs.repeat.ActionRepeat; 1: the agent acts on every 5 Hz
+    step). With K > 1 the preset's env steps and warm-up steps are divided by K and its train
+    ratio multiplied by K, so the run takes the same task steps and makes the same updates as
+    with 1; --env-steps, --warmup-steps and --train-ratio count agent steps and are taken as
+    given. Run directory runs/<agent>_<task>_<preset>_x<K>_seed<seed>."""
     num_envs: int | None = None
     """Override the preset's number of parallel envs."""
     eval_episodes: int | None = None
@@ -277,6 +283,20 @@ class TrainConfig:
                 f"terminal_fraction must be in [0, 1] (a share of the batch), got "
                 f"{self.terminal_fraction}"
             )
+        if (
+            isinstance(self.action_repeat, bool)
+            or not isinstance(self.action_repeat, int)
+            or self.action_repeat < 1
+        ):
+            raise ValueError(
+                f"action_repeat must be an integer >= 1 (task steps per agent decision; 1: "
+                f"every step), got {self.action_repeat!r}"
+            )
+        if self.action_repeat > 1 and self.collector == "ray":
+            raise ValueError(
+                "action_repeat: --action-repeat is applied by the local collector's envs; the "
+                "Ray collector actors build their own: use --collector subprocess with it"
+            )
         if self.collector not in ("subprocess", "ray"):
             raise ValueError(f"collector must be 'subprocess' or 'ray', got {self.collector!r}")
         if self.collector != "ray" and self.ray_address is not None:
@@ -331,6 +351,15 @@ class TrainConfig:
     def schedule(self) -> RunPreset:
         """The preset with this config's overrides applied."""
         base = RUN_PRESETS[self.preset]
+        repeat = self.action_repeat
+        if repeat > 1:
+            # The same task steps and updates as without the repeat (the field's docstring).
+            base = dataclasses.replace(
+                base,
+                env_steps=max(1, round(base.env_steps / repeat)),
+                warmup_steps=round(base.warmup_steps / repeat),
+                train_ratio=base.train_ratio * repeat,
+            )
         overrides = {
             name: getattr(self, name)
             for name in (
@@ -455,7 +484,8 @@ class TrainConfig:
 
         # Gymnasium ids and module:callable names hold "/" and ":"; driving names are kept.
         task = resolve_task(self.task).safe_name
-        return Path("runs") / f"{self.agent_name}_{task}_{self.preset}_seed{self.seed}"
+        repeat = f"_x{self.action_repeat}" if self.action_repeat > 1 else ""
+        return Path("runs") / f"{self.agent_name}_{task}_{self.preset}{repeat}_seed{self.seed}"
 
 
 class NonFiniteLossError(RuntimeError):

@@ -350,6 +350,7 @@ class AsyncCurveEvaluation:
         self._env: WorkerEnv | None = None
         self._env_args: tuple[Any, ...] | None = None
         self._obs = run.obs
+        self._action_repeat = run.cfg.action_repeat
         run.timings.setdefault("eval_wait", 0.0)
 
     @property
@@ -439,7 +440,7 @@ class AsyncCurveEvaluation:
             from hanoiworld_jax.envs import make_task_env
             from hanoiworld_jax.training.run_eval import eval_env_factory
 
-            base = eval_env_factory(self._obs)[0] or make_task_env
+            base = eval_env_factory(self._obs, self._action_repeat)[0] or make_task_env
             self._env = WorkerEnv(
                 functools.partial(base, task, reward=reward, action=action, render=render)
             )

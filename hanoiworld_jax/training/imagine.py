@@ -482,7 +482,7 @@ def run_imagine(cfg: ImagineConfig) -> dict[str, Any]:
             control).
     """
     from hanoiworld_jax.agents.world_model_agent import WorldModelAgent
-    from hanoiworld_jax.envs import make_task_env
+    from hanoiworld_jax.envs import make_agent_env
     from hanoiworld_jax.evaluation import write_video
     from hanoiworld_jax.logging import write_json_atomic
     from hanoiworld_jax.training.run_eval import load_trained_agent
@@ -499,7 +499,13 @@ def run_imagine(cfg: ImagineConfig) -> dict[str, Any]:
             "imagine shows frames; the kinematics control (--obs kinematics) reads state vectors "
             "and has no frame to imagine"
         )
-    env = make_task_env(train_cfg.task, reward=train_cfg.reward, action=train_cfg.action)
+    # The run's action repeat: one imagined step is one of the agent's decisions.
+    env = make_agent_env(
+        train_cfg.task,
+        reward=train_cfg.reward,
+        action=train_cfg.action,
+        action_repeat=train_cfg.action_repeat,
+    )
     world_model = trained.state.params["world_model"]
     key = jax.random.PRNGKey(cfg.seed)
     out = cfg.out_dir

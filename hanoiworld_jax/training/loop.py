@@ -488,7 +488,7 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.config_overrides import given
-    from hanoiworld_jax.envs import make_task_env
+    from hanoiworld_jax.envs import make_agent_env
     from hanoiworld_jax.logging import MetricsLogger, config_to_dict, run_meta, write_json_atomic
     from hanoiworld_jax.replay import TransitionQueue
 
@@ -556,14 +556,17 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     if queue is None:
         queue = TransitionQueue(sched.replay_capacity, sched.num_envs, spec, seed=cfg.seed)
 
-    env_fn = functools.partial(make_task_env, cfg.task, reward=cfg.reward, action=cfg.action)
-    if cfg.obs == "kinematics":
-        from hanoiworld_jax.envs import make_env
-
-        # The state vector is the observation (stored as "vector"); training draws no frames.
-        env_fn = functools.partial(
-            make_env, cfg.task, reward=cfg.reward, action=cfg.action, obs=cfg.obs, render=False
-        )
+    # The state vector is the kinematics control's observation (stored as "vector"): its
+    # training draws no frames. --action-repeat wraps the task (envs.repeat.ActionRepeat).
+    env_fn = functools.partial(
+        make_agent_env,
+        cfg.task,
+        reward=cfg.reward,
+        action=cfg.action,
+        obs=cfg.obs,
+        render=cfg.obs != "kinematics",
+        action_repeat=cfg.action_repeat,
+    )
     collector = make_collection(
         cfg,
         obs,

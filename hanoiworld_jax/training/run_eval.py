@@ -23,19 +23,24 @@ from hanoiworld_jax.training.policies import EvalAgentPolicy
 log = logging.getLogger(__name__)
 
 
-def eval_env_factory(obs: Observation) -> tuple[Callable[..., Any] | None, bool]:
-    """``(env_factory, needs_frames)`` of the harness for a run's observation.
+def eval_env_factory(
+    obs: Observation, action_repeat: int = 1
+) -> tuple[Callable[..., Any] | None, bool]:
+    """``(env_factory, needs_frames)`` of the harness for a run's observation and action
+    repeat (the run's ``cfg.action_repeat``: its agent decides every that many task steps).
 
-    The frame agents read the rendered frames (the harness's default env). The kinematics
-    control reads the env's state vector, so its env is made with ``obs="kinematics"``: the
-    policy gets the vector, and the frames, drawn when a video is recorded, reach the video
-    through ``info["frame"]``.
+    The frame agents read the rendered frames (the harness's default env, None, when there is
+    no repeat). The kinematics control reads the env's state vector, so its env is made with
+    ``obs="kinematics"``: the policy gets the vector, and the frames, drawn when a video is
+    recorded, reach the video through ``info["frame"]``.
     """
-    if obs.key != "vector":
+    if obs.key != "vector" and action_repeat == 1:
         return None, True
-    from hanoiworld_jax.envs import make_env
+    from hanoiworld_jax.envs import make_agent_env
 
-    return functools.partial(make_env, obs="kinematics"), False
+    mode = "kinematics" if obs.key == "vector" else "frames"
+    factory = functools.partial(make_agent_env, obs=mode, action_repeat=action_repeat)
+    return factory, mode == "frames"
 
 
 def evaluate_agent(
@@ -72,7 +77,7 @@ def evaluate_agent(
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
     sched = cfg.schedule
-    default_factory, needs_frames = eval_env_factory(obs)
+    default_factory, needs_frames = eval_env_factory(obs, cfg.action_repeat)
     env_factory = default_factory if env_factory is None else env_factory
     eval_cfg = EvalConfig(
         task=cfg.task,
@@ -245,7 +250,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         sample=eval_cfg.sample,
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out_dir)
-    env_factory, needs_frames = eval_env_factory(obs)
+    env_factory, needs_frames = eval_env_factory(obs, train_cfg.action_repeat)
     runner = None
     if cfg.backend == "ray":
         from hanoiworld_jax.distributed.collectors import bundle_files
