@@ -177,7 +177,7 @@ class FakeSelection:
 
 def fake_run(tmp_path: Path) -> SimpleNamespace:
     return SimpleNamespace(
-        cfg=SimpleNamespace(task="highway-fast", curve_seed=200_000),
+        cfg=SimpleNamespace(task="highway-fast", curve_seed=200_000, action_repeat=1),
         sched=SimpleNamespace(curve_episodes=1),
         run_dir=tmp_path,
         obs=SimpleNamespace(key="vector"),
