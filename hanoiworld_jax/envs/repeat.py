@@ -30,6 +30,15 @@ SUMMED_INFO = ("reward_paper", "reward_env", "progress")
 (:func:`hanoiworld_jax.evaluation.run_episode`): summed over the repeated steps too."""
 
 
+def check_action_repeat(value: Any, name: str = "action repeat") -> None:
+    """ValueError unless ``value`` is an integer >= 1 (``name`` says which setting)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(
+            f"{name} must be an integer >= 1 (task steps per agent decision; 1: every step), "
+            f"got {value!r}"
+        )
+
+
 class ActionRepeat(gymnasium.Wrapper):
     """Steps the wrapped env ``repeat`` times per action (fewer if the episode ends).
 
@@ -42,8 +51,7 @@ class ActionRepeat(gymnasium.Wrapper):
     """
 
     def __init__(self, env: gymnasium.Env, repeat: int) -> None:
-        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
-            raise ValueError(f"action repeat must be an integer >= 1, got {repeat!r}")
+        check_action_repeat(repeat)
         super().__init__(env)
         self.repeat = repeat
 

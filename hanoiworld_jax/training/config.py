@@ -283,15 +283,9 @@ class TrainConfig:
                 f"terminal_fraction must be in [0, 1] (a share of the batch), got "
                 f"{self.terminal_fraction}"
             )
-        if (
-            isinstance(self.action_repeat, bool)
-            or not isinstance(self.action_repeat, int)
-            or self.action_repeat < 1
-        ):
-            raise ValueError(
-                f"action_repeat must be an integer >= 1 (task steps per agent decision; 1: "
-                f"every step), got {self.action_repeat!r}"
-            )
+        from hanoiworld_jax.envs.repeat import check_action_repeat
+
+        check_action_repeat(self.action_repeat, "action_repeat")
         if self.action_repeat > 1 and self.collector == "ray":
             raise ValueError(
                 "action_repeat: --action-repeat is applied by the local collector's envs; the "
