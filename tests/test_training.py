@@ -224,6 +224,13 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     assert summary["task"] == "highway-fast" and summary["action"] == "discrete"
     assert summary["action_choice"] == "mode"
     assert (run_dir / "eval_seed5" / "summary.json").exists()
+    # On the run's own evaluation seeds it gives the final evaluation's episodes again (the
+    # run's eval key, not one from the episode seeds: the RSSM samples its posterior).
+    again = evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=100_000, out=tmp_path / "a"))
+    assert again["seeds"] == [100_000]
+    assert (tmp_path / "a" / "episodes.jsonl").read_text() == (
+        run_dir / "eval" / "episodes.jsonl"
+    ).read_text()
     # --sample draws the actions (seeded per episode: the same records twice), in its own dir.
     sampled = [
         evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=5, sample=True, out=out))

@@ -65,7 +65,7 @@ from hanoiworld_jax.training.curves import (
     reward_calibration,
 )
 from hanoiworld_jax.training.observation import Observation, setup_observation
-from hanoiworld_jax.training.run_eval import evaluate_agent
+from hanoiworld_jax.training.run_eval import evaluate_agent, run_keys
 from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR, CurveSelection
 
 log = logging.getLogger(__name__)
@@ -483,7 +483,6 @@ def open_run(cfg: TrainConfig, losses: Mapping[str, Any] | None = None) -> Run:
 
 def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> Run:
     """:func:`open_run` once the run directory is locked."""
-    import jax
 
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
@@ -522,8 +521,7 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         meta["recoveries"] = recoveries
     write_json_atomic(run_dir / "meta.json", meta)
 
-    root_key = jax.random.PRNGKey(cfg.seed)
-    key_init, key_act, key_train, key_eval = jax.random.split(root_key, 4)
+    key_init, key_act, key_train, key_eval = run_keys(cfg.seed)
     state = api.init_state(agent, key_init)
     train_step = api.make_train_step(agent)
     act_fn = api.make_act_fn(agent)

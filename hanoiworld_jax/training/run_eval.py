@@ -43,6 +43,20 @@ def eval_env_factory(
     return factory, mode == "frames"
 
 
+def run_keys(seed: int) -> tuple[Any, Any, Any, Any]:
+    """A run's four root keys from its seed: ``(init, act, train, eval)``.
+
+    One split for the train loop and ``hanoiworld evaluate --run-dir``: the latter acts with
+    the eval key the run's own final and selected evaluations used (the RSSM agents sample
+    their posterior even when the action is the mode), so on the run's evaluation seeds it
+    gives those episodes again.
+    """
+    import jax
+
+    key_init, key_act, key_train, key_eval = jax.random.split(jax.random.PRNGKey(seed), 4)
+    return key_init, key_act, key_train, key_eval
+
+
 def evaluate_agent(
     cfg: TrainConfig,
     agent: Any,
@@ -224,7 +238,6 @@ def load_trained_agent(run_dir: str | Path, checkpoint: str = "final") -> Traine
 
 def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     """``hanoiworld evaluate --run-dir DIR``: the trained agent of a run on the given seeds."""
-    import jax
 
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.evaluation import run_evaluation
@@ -241,13 +254,11 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     )
     if eval_cfg.task != train_cfg.task:
         log.warning("evaluating an agent trained on %s on %s", train_cfg.task, eval_cfg.task)
+    # The run's own eval key, not one from the episode seeds: the final evaluation's seeds
+    # then give its episodes again (each episode folds its seed into the key).
+    key_eval = run_keys(train_cfg.seed)[3]
     policy = EvalAgentPolicy(
-        agent,
-        api.make_act_fn(agent),
-        state.params,
-        obs,
-        jax.random.PRNGKey(eval_cfg.seed),
-        sample=eval_cfg.sample,
+        agent, api.make_act_fn(agent), state.params, obs, key_eval, sample=eval_cfg.sample
     )
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out_dir)
     env_factory, needs_frames = eval_env_factory(obs, train_cfg.action_repeat)
@@ -265,7 +276,7 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
             train_cfg,
             bundle_files(saved["encoder_bundle"]),
             params_to_numpy(state.params),
-            tuple(int(k) for k in np.asarray(jax.random.PRNGKey(eval_cfg.seed))),
+            tuple(int(k) for k in np.asarray(key_eval)),
             sample=eval_cfg.sample,
         )
         runner = ray_episode_runner(
