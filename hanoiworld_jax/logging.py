@@ -85,18 +85,28 @@ def git_commit(cwd: str | Path | None = None) -> str | None:
     """The current git commit of the source tree, or None outside a checkout.
 
     Read from ``.git`` directly: spawning ``git`` would fork a process that already runs JAX's
-    threads (JAX warns that this may deadlock).
+    threads (JAX warns that this may deadlock). In a linked worktree (``git worktree add``)
+    ``.git`` is a file naming the worktree's git directory, whose ``commondir`` holds the refs.
     """
     root = Path(cwd) if cwd is not None else Path(__file__).resolve().parent.parent
     git = root / ".git"
     try:
+        if git.is_file():
+            line = git.read_text().strip()
+            if not line.startswith("gitdir: "):
+                return None
+            git = (root / line[len("gitdir: ") :]).resolve()
+        common = git
+        if (git / "commondir").exists():
+            common = (git / (git / "commondir").read_text().strip()).resolve()
         head = (git / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head or None
         ref = head[5:]
-        if (git / ref).exists():
-            return (git / ref).read_text().strip() or None
-        for line in (git / "packed-refs").read_text().splitlines():
+        for base in (git, common):
+            if (base / ref).exists():
+                return (base / ref).read_text().strip() or None
+        for line in (common / "packed-refs").read_text().splitlines():
             if line.endswith(" " + ref):
                 return line.split()[0]
     except OSError:

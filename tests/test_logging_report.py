@@ -11,6 +11,7 @@ import numpy as np
 from hanoiworld_jax.logging import (
     MetricsLogger,
     config_to_dict,
+    git_commit,
     read_metrics,
     run_meta,
     write_json_atomic,
@@ -65,3 +66,28 @@ def test_plots__write_pngs(tmp_path):
         {"agent": (list(range(10)), list(range(10)))}, tmp_path / "r.png", references={"idle": 3.0}
     )
     assert grid.stat().st_size > 1000 and curve.stat().st_size > 1000
+
+
+def test_git_commit__reads_a_checkout_a_linked_worktree_and_packed_refs(tmp_path):
+    """A run's meta names its commit also when the code runs from a ``git worktree`` (where
+    ``.git`` is a file), and is None outside a checkout."""
+    import subprocess
+
+    def git(*args, cwd=tmp_path / "repo"):
+        out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    (tmp_path / "repo").mkdir()
+    git("init", "-q")
+    (tmp_path / "repo" / "f").write_text("x")
+    git("add", "f")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    head = git("rev-parse", "HEAD")
+    assert git_commit(tmp_path / "repo") == head
+    git("worktree", "add", "-q", "--detach", str(tmp_path / "wt"), "HEAD")
+    assert (tmp_path / "wt" / ".git").is_file()
+    assert git_commit(tmp_path / "wt") == head
+    git("worktree", "add", "-q", "-b", "side", str(tmp_path / "wt2"), "HEAD")
+    git("pack-refs", "--all")  # the branch's ref now lives only in the common packed-refs
+    assert git_commit(tmp_path / "wt2") == head
+    assert git_commit(tmp_path / "elsewhere") is None

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import platform
 import shutil
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -48,6 +47,7 @@ from hanoiworld_jax.encoder.probe import (
     probe_markdown,
 )
 from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
+from hanoiworld_jax.logging import git_commit
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 
 CURVE_PANELS = (
@@ -108,20 +108,6 @@ def plot_curves(
     plt.close(fig)
 
 
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).parent,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
 def _meta() -> dict[str, Any]:
     import flax
     import optax
@@ -134,7 +120,7 @@ def _meta() -> dict[str, Any]:
         "orbax": getattr(ocp, "__version__", None),
         "device": str(jax.devices()[0].device_kind),
         "platform": jax.default_backend(),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
