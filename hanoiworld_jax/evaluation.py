@@ -73,6 +73,12 @@ class EpisodeRecord:
     """The episode ended without a crash (``info["success"]`` where the env reports it)."""
     truncated: bool
     """The episode was cut by the time limit (not by a crash or the task's own end)."""
+    npc_crashed: bool | None = None
+    """Another vehicle had crashed by the episode's end, into another NPC or into the ego
+    (``info["npc_crashed"]``; None: the env does not report it)."""
+    crashed_after_npc_crash: bool | None = None
+    """The ego crashed on a step that began with a crashed NPC already on the road (a wreck
+    somewhere, not necessarily the car it hit; ``info["npc_crashed_before"]``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,6 +228,12 @@ def run_episode(
         progress=totals["progress"],
         success=None if success is None else bool(success),
         truncated=bool(truncated and not terminated),
+        npc_crashed=bool(info["npc_crashed"]) if "npc_crashed" in info else None,
+        crashed_after_npc_crash=(
+            bool(crashed and info["npc_crashed_before"])
+            if crashed is not None and "npc_crashed_before" in info
+            else None
+        ),
     )
 
 
@@ -247,6 +259,8 @@ def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
         "length": [r.length for r in records],
         "mean_speed": [r.mean_speed for r in records],
         "progress": [r.progress for r in records],
+        "npc_crash_rate": [r.npc_crashed for r in records],
+        "crash_after_npc_crash_rate": [r.crashed_after_npc_crash for r in records],
     }
     for name, values in fields.items():
         if any(v is None for v in values):
@@ -273,6 +287,7 @@ SUMMARY_COLUMNS = (
     ("success_rate", "success", 2),
     ("mean_speed", "speed m/s", 1),
     ("length", "length", 1),
+    ("crash_after_npc_crash_rate", "crashed after an NPC crash", 3),
 )
 
 

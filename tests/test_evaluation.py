@@ -92,6 +92,45 @@ def test_run_evaluation__records_and_summary_match_hand_values(tmp_path):
     assert "0.500 ± 0.500" in (tmp_path / "summary.md").read_text()
 
 
+class WreckEnv:
+    """Four steps; an NPC crash at step ``npc_at`` (seed // 10), the ego's at step 4 when the
+    seed is odd (seed 11: the NPC crashes two steps before the ego; 41: on the ego's step)."""
+
+    def reset(self, *, seed: int):
+        self.seed, self.t, self.npcs = seed, 0, 0
+        return np.zeros((64, 64, 3), np.uint8), {"npc_crashed": 0, "npc_crashed_before": 0}
+
+    def step(self, action):
+        self.t += 1
+        before = self.npcs
+        self.npcs += int(self.t == self.seed // 10)
+        crashed = self.t == 4 and self.seed % 2 == 1
+        info = {"crashed": crashed, "npc_crashed": self.npcs, "npc_crashed_before": before}
+        return np.zeros((64, 64, 3), np.uint8), 1.0, crashed, self.t == 4 and not crashed, info
+
+    def close(self):
+        pass
+
+
+def test_run_evaluation__npc_crashes_and_the_ego_crashes_after_one(tmp_path):
+    from hanoiworld_jax.evaluation import run_episode
+
+    env, policy = WreckEnv(), ConstantPolicy()
+    records = {s: run_episode(env, policy, seed=s) for s in (10, 11, 41, 50, 51)}
+    assert [r.npc_crashed for r in records.values()] == [True, True, True, False, False]
+    # Only 11's crash came after a wreck was on the road; 41's NPC crashed on the ego's step.
+    assert [r.crashed_after_npc_crash for r in records.values()] == [
+        False, True, False, False, False
+    ]  # fmt: skip
+    summary = summarize(list(records.values()))
+    assert summary["npc_crash_rate"]["mean"] == pytest.approx(0.6)
+    assert summary["crash_after_npc_crash_rate"]["mean"] == pytest.approx(0.2)
+    # An env without the fields (CountingEnv) has neither rate.
+    _, _, plain = _evaluate(tmp_path, episodes=2, seed=0)
+    assert plain["npc_crash_rate"] is None and plain["crash_after_npc_crash_rate"] is None
+    assert "crashed after an NPC crash" in markdown_table([("fake", "constant", summary)])
+
+
 def test_run_evaluation__env_reward_mode_selects_env_return(tmp_path):
     _, _, summary = _evaluate(tmp_path, episodes=2, reward="env")
     assert summary["reward"]["mean"] == pytest.approx(1.75)

@@ -286,13 +286,22 @@ def _default_env_config(env_id: str) -> dict[str, Any]:
     return _highway_env_creator(env_id).default_config()
 
 
+def _npc_crashed(base: Any) -> int:
+    """How many vehicles other than the ego have crashed (``vehicle.crashed``)."""
+    ego = base.vehicle
+    return sum(bool(getattr(v, "crashed", False)) for v in base.road.vehicles if v is not ego)
+
+
 class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """A highway-env task with RGB frames, the paper's reward and rich ``info``.
 
     Wraps a highway-env environment configured for the task; :func:`make_env` and
     ``gymnasium.make("hanoiworld/<task>")`` build it with a ``TimeLimit`` and :class:`EpisodeEnd`
     on top (module docstring). ``info`` on reset and on every step holds: ``crashed``,
-    ``offroad``, ``speed`` (m/s), ``forward_speed`` (m/s along the lane), ``progress`` (m along
+    ``offroad``, ``npc_crashed`` (how many other vehicles have crashed, into each other or into
+    the ego: highway-env's NPCs collide among themselves and their wrecks stay on the road),
+    ``npc_crashed_before`` (that count when the step began: a wreck already there when the ego
+    crashed), ``speed`` (m/s), ``forward_speed`` (m/s along the lane), ``progress`` (m along
     the route this step), ``lane_change``, ``reward_env``, ``reward_paper``, ``reward_terms``
     (dict keyed by ``reward.TERM_NAMES``), ``success`` (True on the last step of an episode that
     ends without a crash), ``position`` (world x, y in m), ``task``. On reset the per-step
@@ -404,9 +413,12 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     def _ego_info(self) -> dict[str, Any]:
         scene = self._scene
         ego = self.env.unwrapped.vehicle
+        npc_crashed = _npc_crashed(self.env.unwrapped)
         return {
             "crashed": bool(ego.crashed),
             "offroad": not bool(ego.on_road),
+            "npc_crashed": npc_crashed,
+            "npc_crashed_before": npc_crashed,
             "speed": float(ego.speed),
             "forward_speed": float(scene.ego.forward_speed),
             "position": (float(ego.position[0]), float(ego.position[1])),
@@ -445,6 +457,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         # simulator does not move between calls.
         scene_before = self._scene
 
+        npc_crashed_before = _npc_crashed(base)
         env_obs, reward_env, terminated, truncated, _ = self.env.step(action)
 
         ego = base.vehicle
@@ -470,6 +483,8 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         info = {
             "crashed": crashed,
             "offroad": not bool(ego.on_road),
+            "npc_crashed": _npc_crashed(base),
+            "npc_crashed_before": npc_crashed_before,
             "speed": float(ego.speed),
             "forward_speed": float(scene.ego.forward_speed),
             "position": (float(ego.position[0]), float(ego.position[1])),

@@ -11,7 +11,7 @@ from hanoiworld_jax.envs.tasks import IDLE, SLOWER
 
 INFO_KEYS = {
     "crashed", "offroad", "speed", "forward_speed", "progress", "lane_change", "reward_env",
-    "reward_paper", "reward_terms", "success",
+    "reward_paper", "reward_terms", "success", "npc_crashed", "npc_crashed_before",
 }  # fmt: skip
 
 
@@ -144,6 +144,26 @@ def test_info__keys_on_reset_and_every_step():
         assert isinstance(info["crashed"], bool) and isinstance(info["offroad"], bool)
         assert info["success"] == (done and not info["crashed"])
     assert info["crashed"]  # always-IDLE at 30 m/s runs into the merge traffic on seed 1
+
+
+def test_info__counts_npcs_that_crashed_into_each_other():
+    # Roundabout-fast seed 100000 under `safe`: two NPCs collide in the ring while the ego
+    # waits (measured); the ego never crashes.
+    from hanoiworld_jax.envs.scripted import make_scripted_policy
+
+    env = make_env("roundabout-fast", render=False)
+    policy = make_scripted_policy("safe")
+    obs, info = env.reset(seed=100_000)
+    assert info["npc_crashed"] == info["npc_crashed_before"] == 0
+    counts, done = [0], False
+    while not done:
+        obs, _, term, trunc, info = env.step(policy.act(obs, env))
+        done = term or trunc
+        assert isinstance(info["npc_crashed"], int)
+        assert info["npc_crashed_before"] == counts[-1]  # the count when the step began
+        counts.append(info["npc_crashed"])
+    assert not info["crashed"] and max(counts) >= 2
+    assert counts == sorted(counts)  # wrecks stay on the road
 
 
 def test_crash__gives_minus_collision_penalty():
