@@ -93,8 +93,9 @@ def test_run_evaluation__records_and_summary_match_hand_values(tmp_path):
 
 
 class WreckEnv:
-    """Four steps; an NPC crash at step ``npc_at`` (seed // 10), the ego's at step 4 when the
-    seed is odd (seed 11: the NPC crashes two steps before the ego; 41: on the ego's step)."""
+    """Four steps; an NPC crashes at step seed // 10 (never when that is past 4), the ego at
+    step 4 when the seed is odd (seed 11: the NPC crashes three steps before the ego; 41: on
+    the ego's step)."""
 
     def reset(self, *, seed: int):
         self.seed, self.t, self.npcs = seed, 0, 0

@@ -368,6 +368,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         }
         self._renderer = FrameRenderer(env.unwrapped, task_spec.render)
         self._scene: reward_lib.Scene | None = None
+        self._npc_crashed = 0  # other vehicles crashed after the last step (or reset)
         # The paper reward's arguments on the last step, and whether that step ended the episode:
         # what finish_episode needs to pay the success bonus when a wrapper outside ends it.
         self._last_reward_args: dict[str, Any] | None = None
@@ -413,7 +414,7 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     def _ego_info(self) -> dict[str, Any]:
         scene = self._scene
         ego = self.env.unwrapped.vehicle
-        npc_crashed = _npc_crashed(self.env.unwrapped)
+        npc_crashed = self._npc_crashed = _npc_crashed(self.env.unwrapped)
         return {
             "crashed": bool(ego.crashed),
             "offroad": not bool(ego.on_road),
@@ -457,12 +458,13 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         # simulator does not move between calls.
         scene_before = self._scene
 
-        npc_crashed_before = _npc_crashed(base)
         env_obs, reward_env, terminated, truncated, _ = self.env.step(action)
 
         ego = base.vehicle
         scene = self._scene = reward_lib.scene_from_env(base)
         crashed = bool(ego.crashed)
+        npc_crashed_before, npc_crashed = self._npc_crashed, _npc_crashed(base)
+        self._npc_crashed = npc_crashed
         progress = reward_lib.progress_along_lane(lane_before, position_before, ego.position)
         lane_changed = reward_lib.lane_change_event(
             base.road.network, lane_index_before, ego.lane_index
@@ -483,7 +485,8 @@ class DrivingEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         info = {
             "crashed": crashed,
             "offroad": not bool(ego.on_road),
-            "npc_crashed": _npc_crashed(base),
+            "npc_crashed": npc_crashed,
+            # The count after the previous step (or reset), as with the scene above.
             "npc_crashed_before": npc_crashed_before,
             "speed": float(ego.speed),
             "forward_speed": float(scene.ego.forward_speed),

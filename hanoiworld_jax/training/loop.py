@@ -483,7 +483,6 @@ def open_run(cfg: TrainConfig, losses: Mapping[str, Any] | None = None) -> Run:
 
 def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> Run:
     """:func:`open_run` once the run directory is locked."""
-
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.checkpoint import Checkpointer
     from hanoiworld_jax.config_overrides import given

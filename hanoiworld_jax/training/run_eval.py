@@ -53,8 +53,7 @@ def run_keys(seed: int) -> tuple[Any, Any, Any, Any]:
     """
     import jax
 
-    key_init, key_act, key_train, key_eval = jax.random.split(jax.random.PRNGKey(seed), 4)
-    return key_init, key_act, key_train, key_eval
+    return tuple(jax.random.split(jax.random.PRNGKey(seed), 4))
 
 
 def evaluate_agent(
@@ -238,7 +237,6 @@ def load_trained_agent(run_dir: str | Path, checkpoint: str = "final") -> Traine
 
 def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     """``hanoiworld evaluate --run-dir DIR``: the trained agent of a run on the given seeds."""
-
     from hanoiworld_jax.agents.registry import agent_module
     from hanoiworld_jax.evaluation import run_evaluation
 
