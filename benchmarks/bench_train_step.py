@@ -21,6 +21,7 @@ Run: ``PYTHONPATH=. .venv/bin/python -m benchmarks.bench_train_step [--presets q
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import importlib
 import importlib.util
@@ -93,6 +94,7 @@ def _config(preset: str, cfg: AgentConfig, embed_dim: int | None) -> dict[str, A
         "deter": wm.deter,
         "stoch": f"{wm.stoch}x{wm.classes}",
         "units": wm.units,
+        "start_stride": ac.start_stride,
     }
     if embed_dim is not None:
         out["embed_dim"] = embed_dim
@@ -337,6 +339,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="E of the embeddings (default 2048; smoke 64, the debug encoder bundle's E)",
     )
+    parser.add_argument(
+        "--start-stride",
+        type=int,
+        default=None,
+        help="ActorCriticConfig.start_stride: imagine from every k-th replayed step (default: "
+        "the preset's, 1)",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -354,6 +363,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(f"unknown --parts {unknown}; choose from {PARTS}")
     for preset in presets:
         cfg = agent_config(preset)
+        if args.start_stride is not None:
+            cfg = dataclasses.replace(
+                cfg,
+                actor_critic=dataclasses.replace(cfg.actor_critic, start_stride=args.start_stride),
+            )
         agent = make_agent(cfg, args.embed_dim, ACTION_SPEC)
         # On device once: the host->device copy is bench_replay's "sample+transfer" line.
         batch = jax.device_put(

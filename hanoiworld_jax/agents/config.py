@@ -156,6 +156,12 @@ class ActorCriticConfig:
     """Adam epsilon of actor and critic (DreamerV3 2023)."""
     grad_clip: float = 100.0
     """Global gradient-norm clip of actor and critic (DreamerV3 2023: 100)."""
+    start_stride: int = 1
+    """Imagine from every k-th replayed step of each window: T // k starts per window, at a
+    random offset in [0, k) drawn per update (so every position is a start on average). 1
+    (DreamerV3, the paper) imagines from all B*T posterior states; k > 1 cuts the actor-critic
+    half of the update, most of its cost (benchmarks/README.md), about k-fold at the price of
+    fewer, less correlated starts per update."""
     scales: ActorCriticLossScales = ActorCriticLossScales()
     """Loss weights: actor 1, critic 1, slow-critic regulariser 1."""
 
@@ -172,6 +178,11 @@ class ActorCriticConfig:
             f"need 0 < min_std <= max_std, got {self.min_std}, {self.max_std}",
         )
         _require(self.entropy >= 0.0, "ActorCriticConfig.entropy", "must be >= 0")
+        _require(
+            self.start_stride >= 1,
+            "ActorCriticConfig.start_stride",
+            f"must be >= 1 (1: imagine from every replayed step): {self.start_stride}",
+        )
         for name in ("slow_critic_rate", "return_norm_rate"):
             value = getattr(self, name)
             _require(0.0 < value <= 1.0, f"ActorCriticConfig.{name}", f"must be in (0, 1]: {value}")
@@ -201,6 +212,12 @@ class AgentConfig:
     def __post_init__(self) -> None:
         _require(self.batch_size >= 1, "AgentConfig.batch_size", "must be >= 1")
         _require(self.seq_len >= 1, "AgentConfig.seq_len", "must be >= 1")
+        _require(
+            self.actor_critic.start_stride <= self.seq_len,
+            "ActorCriticConfig.start_stride",
+            f"{self.actor_critic.start_stride} exceeds seq_len {self.seq_len}: a window would "
+            "give no imagination start; use a stride <= seq_len",
+        )
 
 
 PRESETS: dict[str, AgentConfig] = {

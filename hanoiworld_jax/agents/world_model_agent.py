@@ -27,7 +27,9 @@ Where the time goes and why it is shaped like this: imagination from all B*T sta
 the FLOPs. Its scan runs without gradients (REINFORCE needs none through the dynamics, and the
 world model is frozen for it), and the actor, critic, slow critic, reward and continue heads
 are then evaluated once on all [H+1, B*T] imagined features (large matmuls), the actor's
-and critic's gradients taken through that single batched pass.
+and critic's gradients taken through that single batched pass. ``start_stride`` k > 1
+(:class:`~hanoiworld_jax.agents.config.ActorCriticConfig`) imagines from every k-th step only,
+cutting that cost about k-fold (:func:`strided_starts`).
 """
 
 from __future__ import annotations
@@ -566,6 +568,31 @@ def actor_critic_update(
     return new_state, metrics
 
 
+def strided_starts(tree: Any, stride: int, offset: Array | int) -> Any:
+    """Every ``stride``-th step along axis 1 from ``offset``: [B, T, ...] -> [B, T // stride, ...].
+
+    Args:
+        tree: arrays with leading [B, T] (posterior states, flags).
+        stride: k >= 1 (static).
+        offset: start index in [0, k) (may be traced).
+
+    Returns:
+        The same tree with steps offset, offset + k, ..., offset + (T // k - 1) k.
+    """
+
+    def take(x: Array) -> Array:
+        count = x.shape[1] // stride
+        if count < 1:
+            raise ValueError(
+                f"ActorCriticConfig.start_stride {stride} exceeds the window length {x.shape[1]}; "
+                "use a stride <= seq_len"
+            )
+        span = jax.lax.dynamic_slice_in_dim(x, offset, (count - 1) * stride + 1, axis=1)
+        return span[:, ::stride]
+
+    return jax.tree.map(take, tree)
+
+
 def _actor_critic_update(
     agent: WorldModelAgent,
     state: TrainState,
@@ -579,6 +606,14 @@ def _actor_critic_update(
     Returns:
         ((actor, its opt state), (critic, its opt state), slow critic, return scale, metrics).
     """
+    stride = agent.cfg.actor_critic.start_stride
+    if stride > 1:
+        # Every stride-th step from a random offset; only here is the key split, so stride 1
+        # keeps the exact numerics (and random stream) of imagining from all B*T states.
+        key, key_offset = jax.random.split(key)
+        (post_states, is_terminal) = strided_starts(
+            (post_states, is_terminal), stride, jax.random.randint(key_offset, (), 0, stride)
+        )
     start = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), post_states)
     start_cont = 1.0 - is_terminal.reshape(-1).astype(jnp.float32)
     imagination = imagine(agent, world_model, state.params["actor"], start, start_cont, key)

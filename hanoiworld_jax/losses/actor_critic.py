@@ -10,9 +10,9 @@ The paper's Algorithm 1 (``alg:actor_critic``), following DreamerV3:
 - :func:`actor_loss`: REINFORCE, -log pi(a_t|f_t) sg((G_t - V_t) / max(1, S)) - beta H(pi)
   ("Actor update"), with S the return scale of :func:`update_return_scale`.
 
-N is the number of imagination starts (B*T), H the horizon. Every term is multiplied by a
-per-step weight (the cumulative predicted continue, DreamerV3) that callers pass in with its
-gradient stopped.
+N is the number of imagination starts (B*T; B*(T//k) with ``start_stride`` k), H the
+horizon. Every term is multiplied by a per-step weight (the cumulative predicted continue,
+DreamerV3) that callers pass in with its gradient stopped.
 
 Users extend or replace these terms without editing the package: a
 :class:`~hanoiworld_jax.losses.extend.LossTerm` receives an :class:`ActorCriticLossInputs` and
@@ -40,7 +40,8 @@ LossFn = Callable[[Mapping[str, Array]], Array]
 class ActorCriticLossInputs:
     """What a user actor-critic term (``LossTerm.fn``) receives: batch-major ``[N, H, ...]``.
 
-    N = B*T imagination starts (one per replayed step, row-major over [B, T]), H the horizon;
+    N = B*T imagination starts (one per replayed step, row-major over [B, T]; B*(T//k), every
+    k-th step, with ``ActorCriticConfig.start_stride`` k), H the horizon;
     index t is imagined step t. Built inside the actor-critic gradient: fields marked "grad
     actor" carry gradients to ``params["actor"]``, "grad critic" to ``params["critic"]``; the
     rest (the world model's predictions included: it is frozen for this update) are constants.

@@ -53,3 +53,14 @@ def test_config__validation_names_the_field(make, field):
 def test_config__is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         agent_config("debug").batch_size = 3  # type: ignore[misc]
+
+
+def test_actor_critic_config__start_stride_must_fit_the_window():
+    base = agent_config("debug")
+    with pytest.raises(ValueError, match="start_stride"):
+        dataclasses.replace(base.actor_critic, start_stride=0)
+    with pytest.raises(ValueError, match="exceeds seq_len"):
+        dataclasses.replace(
+            base,
+            actor_critic=dataclasses.replace(base.actor_critic, start_stride=base.seq_len + 1),
+        )

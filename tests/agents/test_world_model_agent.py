@@ -6,6 +6,8 @@ no-retrace, determinism, overfit and metric tests.
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -180,3 +182,51 @@ def test_act_fn__shapes_reset_and_greedy_determinism(agent):
     _, greedy_a = act(state.params, carry1, embed, ~first, jax.random.PRNGKey(1), explore=False)
     _, greedy_b = act(state.params, carry1, embed, ~first, jax.random.PRNGKey(2), explore=False)
     np.testing.assert_array_equal(greedy_a, greedy_b)
+
+
+def test_strided_starts__every_kth_step_from_the_offset():
+    x = jnp.arange(2 * 8).reshape(2, 8)
+    flags = x % 2 == 0
+    picked, picked_flags = jax.jit(wma.strided_starts, static_argnums=1)((x, flags), 3, 2)
+    np.testing.assert_array_equal(picked, [[2, 5], [10, 13]])
+    np.testing.assert_array_equal(picked_flags, [[True, False], [True, False]])
+    np.testing.assert_array_equal(wma.strided_starts(x, 3, 0), [[0, 3], [8, 11]])
+    np.testing.assert_array_equal(wma.strided_starts(x, 1, 0), x)
+
+
+def test_actor_critic__start_stride_imagines_from_every_kth_posterior(cfg):
+    # The strided update is the stride-1 update on the posteriors at the drawn offset: the
+    # stride is wired in where the starts are formed, and nothing else changes.
+    strided_cfg = dataclasses.replace(
+        cfg, actor_critic=dataclasses.replace(cfg.actor_critic, start_stride=2)
+    )
+    agent, strided = (
+        make_agent(cfg, E, ActionSpec(True, 5)),
+        make_agent(strided_cfg, E, ActionSpec(True, 5)),
+    )
+    state = wma.init_state(agent, jax.random.PRNGKey(0))
+    batch = make_batch(cfg, seed=3)
+    posts, _, _ = agent.rssm.observe(
+        state.params["world_model"]["rssm"],
+        agent.obs_model.encode(None, batch["embed"]),
+        agent.action_vector(batch["action"]),
+        batch["is_first"],
+        jax.random.PRNGKey(0),
+    )
+    key = jax.random.PRNGKey(7)
+    *_, got = wma._actor_critic_update(
+        strided, state, state.params["world_model"], posts, batch["is_terminal"], key
+    )
+    key_ac, key_offset = jax.random.split(key)
+    offset = jax.random.randint(key_offset, (), 0, 2)
+    sub_posts, sub_terminal = wma.strided_starts((posts, batch["is_terminal"]), 2, offset)
+    assert sub_terminal.shape == (cfg.batch_size, cfg.seq_len // 2)
+    *_, want = wma._actor_critic_update(
+        agent, state, state.params["world_model"], sub_posts, sub_terminal, key_ac
+    )
+    *_, full = wma._actor_critic_update(
+        agent, state, state.params["world_model"], posts, batch["is_terminal"], key
+    )
+    for name in ("loss/actor", "loss/critic", "actor/entropy"):
+        np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    assert not np.isclose(float(got["loss/critic"]), float(full["loss/critic"]))
