@@ -158,10 +158,10 @@ class ActorCriticConfig:
     """Global gradient-norm clip of actor and critic (DreamerV3 2023: 100)."""
     start_stride: int = 1
     """Imagine from every k-th replayed step of each window: T // k starts per window, at a
-    random offset in [0, k) drawn per update (so every position is a start on average). 1
-    (DreamerV3, the paper) imagines from all B*T posterior states; k > 1 cuts the actor-critic
-    half of the update, most of its cost (benchmarks/README.md), about k-fold at the price of
-    fewer, less correlated starts per update."""
+    random offset in [0, k) drawn per update (with T divisible by k every step is a start equally
+    often; else the last T mod k never are). 1 (DreamerV3, the paper) imagines from all B*T
+    posterior states; k > 1 cuts the actor-critic half of the update, most of its cost
+    (benchmarks/README.md), about k-fold at the price of fewer, less correlated starts."""
     scales: ActorCriticLossScales = ActorCriticLossScales()
     """Loss weights: actor 1, critic 1, slow-critic regulariser 1."""
 
