@@ -1,11 +1,16 @@
 """The scripted floors: every scripted policy on every task, through the evaluation harness.
 
     python experiments/floors.py --out docs/floors --workers 2
+    python experiments/floors.py --out docs/floors_heldout --seed 100000 --episodes 50 \
+        --tasks highway-fast merge-fast roundabout-fast
 
-Each (task, policy) cell runs N episodes on seeds 0..N-1 (100 on the cheap tasks, 20 on highway
-and roundabout by default) with render=False (scripted policies read the simulator, not the
-frames; dynamics are the same). One run records both reward modes. Writes
-``<out>/<task>_<policy>/`` per cell, ``<out>/floors.json`` and ``<out>/floors.md``.
+Each (task, policy) cell runs N episodes on seeds S..S+N-1 (S = ``--seed``, 0 by default; 100 on
+the cheap tasks, 20 on highway and roundabout by default). The second command scores the floors
+on the held-out seeds that every trained agent's final evaluation uses (``eval_seed`` 100000), so
+an agent's row and a floor's compare the same scenarios. Every cell runs with render=False
+(scripted policies read the simulator, not the frames; dynamics are the same). One run records
+both reward modes. Writes ``<out>/<task>_<policy>/`` per cell, ``<out>/floors.json`` and
+``<out>/floors.md``.
 """
 
 from __future__ import annotations
@@ -27,11 +32,11 @@ TASK_EPISODES = {
 POLICIES = ("random", "idle", "slower", "safe")
 
 
-def run_cell(task: str, policy: str, episodes: int, out: str) -> dict:
+def run_cell(task: str, policy: str, episodes: int, out: str, seed: int = 0) -> dict:
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
     cfg = EvalConfig(
-        task=task, policy=policy, episodes=episodes, seed=0, out=Path(out), render=False
+        task=task, policy=policy, episodes=episodes, seed=seed, out=Path(out), render=False
     )
     return run_evaluation(cfg)
 
@@ -43,6 +48,9 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="*", default=list(TASK_EPISODES))
     parser.add_argument("--policies", nargs="*", default=list(POLICIES))
     parser.add_argument("--episodes", type=int, default=None, help="override every cell's N")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of every cell's first episode (default 0)"
+    )
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     cells = [(t, p) for t in args.tasks for p in args.policies]
@@ -50,7 +58,12 @@ def main() -> None:
     with ProcessPoolExecutor(args.workers) as pool:
         futures = {
             (t, p): pool.submit(
-                run_cell, t, p, args.episodes or TASK_EPISODES[t], str(args.out / f"{t}_{p}")
+                run_cell,
+                t,
+                p,
+                args.episodes or TASK_EPISODES[t],
+                str(args.out / f"{t}_{p}"),
+                args.seed,
             )
             for t, p in cells
         }

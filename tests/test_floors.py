@@ -40,3 +40,24 @@ def test_floor_bar__is_the_best_safe_floor(task, policy, reward):
 
 def test_floor_bar__none_without_floors():
     assert floor_bar("hanoiworld/bandit") is None
+
+
+def test_floors_script__scores_cells_from_the_given_first_seed(tmp_path):
+    """experiments/floors.py --seed S runs each cell's episodes on seeds S, S+1, ... (the held-out
+    floors that the agents' final evaluations are compared with)."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "floors.py"
+    out = tmp_path / "floors"
+    subprocess.run(
+        [sys.executable, str(script), "--out", str(out), "--tasks", "merge-fast"]
+        + ["--policies", "idle", "--episodes", "2", "--seed", "100000", "--workers", "1"],
+        check=True,
+        capture_output=True,
+    )
+    (cell,) = json.loads((out / "floors.json").read_text())
+    assert (cell["task"], cell["policy"], cell["episodes"]) == ("merge-fast", "idle", 2)
+    assert cell["seeds"] == [100000, 100001]
+    episodes = (out / "merge-fast_idle" / "episodes.jsonl").read_text().splitlines()
+    assert [json.loads(line)["seed"] for line in episodes] == [100000, 100001]
