@@ -79,6 +79,10 @@ class EpisodeRecord:
     crashed_after_npc_crash: bool | None = None
     """The ego crashed on a step that began with a crashed NPC already on the road (a wreck
     somewhere, not necessarily the car it hit; ``info["npc_crashed_before"]``)."""
+    action_counts: list[int] | None = None
+    """[n] how often the policy chose each of a ``Discrete(n)`` action space's actions, one
+    count per decision (a decision with an action repeat spans several steps); None for any
+    other action space."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,10 +200,14 @@ def run_episode(
     present = {*summed, "speed"}
     step_return = 0.0
     speeds: list[float] = []
+    discrete = _discrete_actions(getattr(env, "action_space", None))
+    counts = None if discrete is None else np.zeros(discrete[0], np.int64)
     length = 0
     terminated = truncated = False
     while not (terminated or truncated):
         action = policy.act(obs, env)
+        if counts is not None:
+            counts[int(np.asarray(action)) - discrete[1]] += 1
         obs, reward, terminated, truncated, info = env.step(action)
         # An agent with an action repeat (envs.repeat) takes several task steps per call.
         length += int(info.get("task_steps", 1))
@@ -234,7 +242,42 @@ def run_episode(
             if crashed is not None and "npc_crashed_before" in info
             else None
         ),
+        action_counts=None if counts is None else [int(c) for c in counts],
     )
+
+
+def _discrete_actions(space: Any) -> tuple[int, int] | None:
+    """``(n, start)`` of a ``gymnasium.spaces.Discrete`` action space; None for any other."""
+    import gymnasium
+
+    if not isinstance(space, gymnasium.spaces.Discrete):
+        return None
+    return int(space.n), int(space.start)
+
+
+def action_fractions(
+    records: Sequence[EpisodeRecord], names: Sequence[str] | None = None
+) -> dict[str, float] | None:
+    """The share of each action among all the records' decisions, ``{name: fraction}`` (names
+    default ``a0..``); None when a record has no counts or the records disagree on the number
+    of actions."""
+    counts = [r.action_counts for r in records]
+    if not counts or any(c is None for c in counts) or len({len(c) for c in counts}) != 1:
+        return None
+    total = np.sum(np.asarray(counts, np.int64), axis=0)
+    names = list(names) if names is not None else [f"a{i}" for i in range(total.size)]
+    if len(names) != total.size:
+        raise ValueError(f"{len(names)} action names for {total.size} actions")
+    return {n: float(c) / max(1, int(total.sum())) for n, c in zip(names, total, strict=True)}
+
+
+def format_actions(fractions: dict[str, float] | None) -> str:
+    """``{name: fraction}`` as ``"SLOWER 0.98, IDLE 0.02"`` (largest first, zeros left out);
+    ``"n/a"`` for None."""
+    if fractions is None:
+        return "n/a"
+    shown = sorted(((f, n) for n, f in fractions.items() if f > 0), reverse=True)
+    return ", ".join(f"{n} {f:.2f}" for f, n in shown) or "none"
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -430,7 +473,13 @@ def run_evaluation(
             f"0..{cfg.episodes - 1}"
         )
     summary = summarize(records)
+    from hanoiworld_jax.envs import action_names
+
+    counted = records[0].action_counts
     summary.update(
+        action_fractions=action_fractions(
+            records, None if counted is None else action_names(len(counted), str(cfg.task))
+        ),
         task=cfg.task,
         policy=name,
         reward_mode=cfg.reward,
@@ -442,7 +491,11 @@ def run_evaluation(
         env_steps=int(sum(r.length for r in records)),
     )
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    _write_atomic(out / "summary.md", markdown_table([(cfg.task, name, summary)]))
+    _write_atomic(
+        out / "summary.md",
+        markdown_table([(cfg.task, name, summary)])
+        + f"\nActions (share of all decisions): {format_actions(summary['action_fractions'])}\n",
+    )
     return summary
 
 

@@ -132,6 +132,55 @@ def test_run_evaluation__npc_crashes_and_the_ego_crashes_after_one(tmp_path):
     assert "crashed after an NPC crash" in markdown_table([("fake", "constant", summary)])
 
 
+class SeedPolicy(ConstantPolicy):
+    """Action (seed + step) % 3 at each step of the episode."""
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self.t = 0
+
+    def act(self, obs, env):
+        self.t += 1
+        return np.int64((self.seeds[-1] + self.t) % 3)
+
+
+def test_run_evaluation__counts_the_discrete_actions_of_each_episode(tmp_path):
+    import gymnasium
+
+    env = CountingEnv()
+    cfg = EvalConfig(task="fake", policy="seeded", out=tmp_path, episodes=2, seed=0)
+    factory = lambda *a, **k: env  # noqa: E731
+    # Without an action space there is nothing to count.
+    assert run_evaluation(cfg, policy=SeedPolicy(), env_factory=factory)["action_fractions"] is None
+    env.action_space = gymnasium.spaces.Discrete(3, start=0)
+    summary = run_evaluation(cfg, policy=SeedPolicy(), env_factory=factory)
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    # seed 0: 3 steps, actions 1, 2, 0; seed 1: 4 steps, actions 2, 0, 1, 2.
+    assert [r["action_counts"] for r in records] == [[1, 1, 1], [1, 1, 2]]
+    assert summary["action_fractions"] == pytest.approx({"a0": 2 / 7, "a1": 2 / 7, "a2": 3 / 7})
+    assert (
+        "Actions (share of all decisions): a2 0.43, a1 0.29, a0 0.29"
+        in (tmp_path / "summary.md").read_text()
+    )
+
+
+def test_action_fractions__driving_names_and_mismatched_counts():
+    from hanoiworld_jax.envs import action_names
+    from hanoiworld_jax.evaluation import EpisodeRecord, action_fractions
+
+    def record(counts):
+        return EpisodeRecord(0, 0, 0.0, None, None, 1, None, None, None, None, None, False,
+                             action_counts=counts)  # fmt: skip
+
+    names = action_names(5, "merge-fast")
+    assert names == ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]
+    assert action_names(5, "hanoiworld/bandit") == ["a0", "a1", "a2", "a3", "a4"]
+    fractions = action_fractions([record([0, 0, 0, 0, 3]), record([0, 1, 0, 0, 0])], names)
+    assert fractions == {"LANE_LEFT": 0, "IDLE": 0.25, "LANE_RIGHT": 0, "FASTER": 0, "SLOWER": 0.75}
+    assert action_fractions([record([1, 0]), record(None)]) is None
+    assert action_fractions([record([1, 0]), record([1, 0, 0])]) is None
+
+
 def test_run_evaluation__env_reward_mode_selects_env_return(tmp_path):
     _, _, summary = _evaluate(tmp_path, episodes=2, reward="env")
     assert summary["reward"]["mean"] == pytest.approx(1.75)

@@ -62,6 +62,19 @@ def test_train__debug_run_writes_the_whole_run_directory_and_refuses_to_overwrit
     ):
         assert (run_dir / name).exists(), name
     assert summary["episodes"] == 1 and summary["first_seed"] == 100_000
+    # The final evaluation's greedy actions, shared out over highway-env's five meta-actions.
+    assert list(summary["action_fractions"]) == [
+        "LANE_LEFT",
+        "IDLE",
+        "LANE_RIGHT",
+        "FASTER",
+        "SLOWER",
+    ]
+    assert sum(summary["action_fractions"].values()) == pytest.approx(1.0)
+    assert (
+        "Actions of the evaluation (share of the greedy decisions): final: "
+        in (run_dir / "report.md").read_text()
+    )
     meta = json.loads((run_dir / "meta.json").read_text())
     assert "jax" in meta["versions"]
     train_records = read_metrics(run_dir / "metrics.jsonl", kind="train")

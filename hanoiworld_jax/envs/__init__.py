@@ -33,6 +33,7 @@ from hanoiworld_jax.envs.tasks import (  # noqa: E402
     DrivingEnv,
     EpisodeEnd,
     TaskSpec,
+    action_names,
     get_task,
     gymnasium_id,
     make_env,
@@ -57,6 +58,7 @@ from hanoiworld_jax.envs.repeat import ActionRepeat, make_agent_env  # noqa: E40
 
 __all__ = [
     "ACTION_NAMES",
+    "action_names",
     "ActionRepeat",
     "HIGHWAY_REWARD",
     "MERGE_REWARD",

@@ -104,7 +104,8 @@ class WorkerFailure(RuntimeError):
 
 
 def _worker_main(conn: Connection, env_fn: Callable[[], Any]) -> None:
-    """Subprocess loop: owns one env and answers ("reset", seed) / ("step", action)."""
+    """Subprocess loop: owns one env and answers ("reset", seed) / ("step", action) /
+    ("action_space", None)."""
     try:
         env = env_fn()
         while True:
@@ -115,6 +116,8 @@ def _worker_main(conn: Connection, env_fn: Callable[[], Any]) -> None:
             elif command == "reset":
                 obs, info = env.reset(seed=payload)
                 conn.send(("ok", (obs, info)))
+            elif command == "action_space":
+                conn.send(("ok", getattr(env, "action_space", None)))
             elif command == "close":
                 env.close()
                 return

@@ -74,6 +74,14 @@ ACTION_NAMES: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "S
 """highway-env's DiscreteMetaAction order."""
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 
+
+def action_names(num_actions: int, task: str) -> list[str]:
+    """highway-env's meta-action names on the driving tasks (5 actions), else ``a0..``."""
+    if num_actions == len(ACTION_NAMES) and not ("/" in task or ":" in task):
+        return list(ACTION_NAMES)
+    return [f"a{i}" for i in range(num_actions)]
+
+
 REWARD_MODES: tuple[str, ...] = ("paper", "env")
 ACTION_MODES: tuple[str, ...] = ("discrete", "continuous")
 OBS_MODES: tuple[str, ...] = ("frames", "kinematics")

@@ -62,15 +62,6 @@ CALIBRATION_STEPS = 2048
 """Newest replayed steps per stream the reward calibration reads."""
 
 
-def action_names(num_actions: int, task: str) -> list[str]:
-    """highway-env's meta-action names on the driving tasks (5 actions), else ``a0..``."""
-    from hanoiworld_jax.envs import ACTION_NAMES
-
-    if num_actions == len(ACTION_NAMES) and not ("/" in task or ":" in task):
-        return list(ACTION_NAMES)
-    return [f"a{i}" for i in range(num_actions)]
-
-
 class ActionCounter:
     """Wraps a collection policy ``(obs [N, ...], is_first [N]) -> actions [N]`` and counts
     the discrete actions it returns (nothing for continuous actions)."""
@@ -221,6 +212,8 @@ def _curve_record(
         if isinstance(stat, dict):
             record[key] = stat["mean"]
     if agent.action_spec.discrete:
+        from hanoiworld_jax.envs import action_names
+
         names = action_names(agent.action_spec.size, cfg.task)
         record.update(_fractions(counts, names, "action/"))
     return record
@@ -276,12 +269,24 @@ class WorkerEnv:
             evaluation (as the collector's workers).
     """
 
+    _ASK = object()  # the action space not yet asked for (a worker env may have none)
+
     def __init__(self, env_fn: Any, timeout_s: float | None = 120.0) -> None:
         import multiprocessing as mp
 
         from hanoiworld_jax.envs.collector import _SubprocessWorker
 
         self._worker = _SubprocessWorker(env_fn, mp.get_context("spawn"), timeout_s)
+        self._action_space: Any = self._ASK
+
+    @property
+    def action_space(self) -> Any:
+        """The worker env's action space (asked once; ``run_episode`` counts discrete actions
+        by it, as it does on a local env)."""
+        if self._action_space is self._ASK:
+            self._worker.send("action_space", None)
+            self._action_space = self._worker.receive()
+        return self._action_space
 
     def reset(self, *, seed: int | None = None) -> Any:
         self._worker.send("reset", seed)
@@ -553,6 +558,8 @@ def log_collect_actions(run: Any, counts: np.ndarray, source: str) -> None:
     counts = np.asarray(counts)
     if not run.agent.action_spec.discrete or counts.sum() == 0:
         return
+    from hanoiworld_jax.envs import action_names
+
     names = action_names(counts.size, run.cfg.task)
     record = {f"count/{n}": float(c) for n, c in zip(names, counts, strict=True)}
     record["warmup"] = float(source == "warmup")

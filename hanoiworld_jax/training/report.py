@@ -23,7 +23,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from hanoiworld_jax.evaluation import markdown_table
+from hanoiworld_jax.evaluation import format_actions, markdown_table
 from hanoiworld_jax.logging import read_metrics
 from hanoiworld_jax.report import plot_metric_grid, plot_returns
 from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR
@@ -163,6 +163,17 @@ def calibration_lines(run_dir: Path) -> list[str]:
     ]
 
 
+def action_share_lines(summary: dict[str, Any], selected: dict[str, Any] | None) -> list[str]:
+    """The share of each discrete action in the final (and selected) evaluation's greedy
+    decisions; nothing for continuous actions or a summary written before it was counted."""
+    rows = [("final", summary)] + ([("selected", selected)] if selected is not None else [])
+    shown = [(name, s["action_fractions"]) for name, s in rows if s.get("action_fractions")]
+    if not shown:
+        return []
+    parts = "; ".join(f"{name}: {format_actions(f)}" for name, f in shown)
+    return [f"Actions of the evaluation (share of the greedy decisions): {parts}.", ""]
+
+
 def write_run_report(
     run_dir: str | Path, summary: dict[str, Any], selected: dict[str, Any] | None = None
 ) -> Path:
@@ -238,6 +249,7 @@ def write_run_report(
                 else []
             )
         ),
+        *action_share_lines(summary, selected),
         *(
             [
                 f"Selected: the checkpoint of the best evaluation during training (lowest "
