@@ -51,12 +51,15 @@ def run_info(run_dir: Path) -> dict[str, Any]:
 
 def _update(run_dir: Path, sub: str) -> str:
     """The update the folder's checkpoint was taken at: the selected one's from its summary,
-    the final one's from the run's ``timings.json``; ``?`` where neither says."""
+    the final one's (``eval/``, or a folder whose summary says ``checkpoint: final``) from the
+    run's ``timings.json``; ``?`` where neither says."""
     summary = run_dir / sub / "summary.json"
-    if summary.exists() and "selected_update" in (loaded := json.loads(summary.read_text())):
+    loaded = json.loads(summary.read_text()) if summary.exists() else {}
+    if "selected_update" in loaded:
         return str(loaded["selected_update"])
     timings = run_dir / "timings.json"
-    if sub == "eval" and timings.exists():
+    final = sub == "eval" or loaded.get("checkpoint") == "final"  # `hanoiworld evaluate --out`
+    if final and timings.exists():
         return str(json.loads(timings.read_text()).get("updates", "?"))
     return "?"
 
