@@ -207,7 +207,17 @@ def run_episode(
     while not (terminated or truncated):
         action = policy.act(obs, env)
         if counts is not None:
-            counts[int(np.asarray(action)) - discrete[1]] += 1
+            # Checked here: numpy would count a negative index at the far end, silently.
+            slot = int(np.asarray(action)) - discrete[1]
+            if not 0 <= slot < counts.size:
+                raise ValueError(
+                    f"the policy returned action {np.asarray(action).item()!r}, outside the "
+                    f"env's action space Discrete({counts.size}, start={discrete[1]}) "
+                    f"(episode seed {seed}): a "
+                    f"policy of this env must return an integer in "
+                    f"[{discrete[1]}, {discrete[1] + counts.size - 1}]"
+                )
+            counts[slot] += 1
         obs, reward, terminated, truncated, info = env.step(action)
         # An agent with an action repeat (envs.repeat) takes several task steps per call.
         length += int(info.get("task_steps", 1))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import shutil
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -30,7 +31,8 @@ from hanoiworld_jax.training.selection import CurveSelection
 pytestmark = pytest.mark.xdist_group("async_eval")
 
 EVAL_EVERY = 4
-"""Curve points at updates 4 and 8 of 10: the last one is still in flight when training ends."""
+"""Curve points at updates 4 and 8 of 10, and at the final update 10 (the schedule does not
+divide it): the last one is still in flight when training ends."""
 COMPARED = ("updates", "step", "episodes", "reward", "reward_paper", "reward_env",
             "collision_rate", "mean_speed", "length")  # fmt: skip
 
@@ -69,8 +71,8 @@ def evals(run_dir: Path) -> list[dict]:
 def test_async_eval__same_curve_points_and_updates_as_the_synchronous_run(runs):
     sync, async_ = evals(runs.sync), evals(runs.async_)
     # The same curve points, at the snapshot's update and env step (not where it finished).
-    assert [(r["updates"], r["step"]) for r in sync] == [(4, 30), (8, 40)]
-    assert [(r["updates"], r["step"]) for r in async_] == [(4, 30), (8, 40)]
+    assert [(r["updates"], r["step"]) for r in sync] == [(4, 30), (8, 40), (10, 40)]
+    assert [(r["updates"], r["step"]) for r in async_] == [(4, 30), (8, 40), (10, 40)]
     # The same updates for the same env steps.
     steps = {name: [r["step"] for r in read_metrics(d / "metrics.jsonl", kind="train")]
              for name, d in (("sync", runs.sync), ("async", runs.async_))}  # fmt: skip
@@ -89,8 +91,8 @@ def test_async_eval__same_curve_points_and_updates_as_the_synchronous_run(runs):
     assert async_[0]["seconds/eval"] < async_[1]["seconds/eval"] <= timings["async"]["eval"]
     assert async_[0]["seconds/train"] < async_[1]["seconds/train"] < timings["async"]["train"]
     assert async_[0]["snapshot_time"] < async_[0]["time"]
-    # The update-8 evaluation, perhaps still in flight when training ended, joined at the close.
-    for update in (4, 8):
+    # The final update's evaluation, in flight when training ended, joined at the close.
+    for update in (4, 8, 10):
         assert (runs.async_ / "curve" / f"update_{update:07d}" / "summary.json").exists()
     assert (runs.async_ / "learning_curve.png").exists()
 
@@ -129,9 +131,13 @@ def test_async_eval__selects_a_curve_point_with_the_state_of_its_update(runs):
     # The snapshot's state, the one the synchronous run offered at that update: equal leaves.
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(sync_state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # Its final evaluation ran after the join (update 10 is no curve point).
-    summary = json.loads((runs.async_ / "eval_selected" / "summary.json").read_text())
-    assert summary["selected_update"] == point["updates"]
+    # Its final evaluation ran after the join; none when the final state (update 10, the
+    # last curve point) is the selected one: eval/ is its evaluation then.
+    if point["updates"] == 10:
+        assert not (runs.async_ / "eval_selected").exists()
+    else:
+        summary = json.loads((runs.async_ / "eval_selected" / "summary.json").read_text())
+        assert summary["selected_update"] == point["updates"]
 
 
 def _template(run_dir: Path):
@@ -332,3 +338,21 @@ def test_async_curve_evaluation__ctrl_c_while_closing_drops_the_one_in_flight(
     assert "update 0 in flight is dropped" in caplog.text
     assert evaluation.in_flight is None and run.logger.records == []
     fake_episodes.gates[0].set()
+
+
+def test_final_curve_point__not_evaluated_again_when_a_finished_run_is_reopened(runs, tmp_path):
+    # Last in the module: a copy of the synchronous run, opened again with --resume at the same
+    # budget, trains nothing and makes no second curve point at the final update.
+    run_dir = tmp_path / "sync"
+    shutil.copytree(runs.sync, run_dir)
+    before = [(r["updates"], r["step"]) for r in evals(run_dir)]
+    train(config(run_dir, resume=True))
+    assert (
+        [(r["updates"], r["step"]) for r in evals(run_dir)]
+        == before
+        == [
+            (4, 30),
+            (8, 40),
+            (10, 40),
+        ]
+    )

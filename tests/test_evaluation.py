@@ -164,6 +164,28 @@ def test_run_evaluation__counts_the_discrete_actions_of_each_episode(tmp_path):
     )
 
 
+def test_run_episode__an_action_outside_the_discrete_space_is_named(tmp_path):
+    import gymnasium
+
+    from hanoiworld_jax.evaluation import run_episode
+
+    class Minus(SeedPolicy):
+        """(seed + step) % 3 - 1: on seed 1, action 1, then -1."""
+
+        def act(self, obs, env):
+            return super().act(obs, env) - 1
+
+    env = CountingEnv()
+    # numpy would count the -1 as the last action, silently; it is named instead.
+    for start, allowed in ((0, r"\[0, 2\]"), (1, r"\[1, 3\]")):
+        env.action_space = gymnasium.spaces.Discrete(3, start=start)
+        message = rf"action -1, outside .*Discrete\(3, start={start}\).* integer in {allowed}"
+        with pytest.raises(ValueError, match=message):
+            run_episode(env, Minus(), seed=1)
+    env.action_space = gymnasium.spaces.Discrete(3, start=0)
+    assert run_episode(env, SeedPolicy(), seed=1).action_counts == [1, 1, 2]
+
+
 def test_action_fractions__driving_names_and_mismatched_counts():
     from hanoiworld_jax.envs import action_names
     from hanoiworld_jax.evaluation import EpisodeRecord, action_fractions

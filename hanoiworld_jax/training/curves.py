@@ -1,6 +1,7 @@
 """Learning curves and diagnostics of a run (host): what a researcher debugging an agent reads.
 
-- :func:`evaluate_during_training`: every ``eval_every`` updates, the greedy policy on
+- :func:`evaluate_during_training`: every ``eval_every`` updates (and at the final update,
+  :func:`~hanoiworld_jax.training.loop.final_curve_point`), the greedy policy on
   ``curve_episodes`` fixed held-out seeds (``curve_seed``, the same every time, so points
   differ by the policy only); one ``kind: "eval"`` record in ``metrics.jsonl`` (and
   TensorBoard ``eval/*``) with the mean returns, collision rate, speed, the fraction of each

@@ -842,6 +842,29 @@ def train_update(
         run.curve_eval.poll(run)  # the one in flight, if it has finished
 
 
+def final_curve_point(run: Run) -> None:
+    """The learning curve's last point at the final update, where ``eval_every`` does not
+    divide it (quick: 250, 500, 750, then 875). Without it the curve and the checkpoint
+    selection never see the state the run ends with, and a last point a hundred updates before
+    the end can differ from the final evaluation by a crash rate of 0.3. The same evaluation as
+    every curve point (synchronous, or ``--async-eval``'s, joined when the run closes), so the
+    final state can be the selected one. Skipped when the run already holds an ``eval`` record
+    of this update (a finished run opened again with ``--resume``)."""
+    from hanoiworld_jax.logging import read_metrics
+
+    sched, updates = run.sched, run.counters.updates
+    if not sched.eval_every or updates == 0 or updates % sched.eval_every == 0:
+        return
+    records = read_metrics(run.logger.path, kind="eval")
+    if any(int(record.get("updates", -1)) == updates for record in records):
+        return
+    run.flush_metrics()
+    if run.curve_eval is not None:
+        run.curve_eval.start(run)
+    else:
+        evaluate_during_training(run)
+
+
 def show_progress(run: Run) -> None:
     """The progress bar's updates, last return and env steps per second."""
     if run.bar is None:
@@ -953,6 +976,7 @@ def _train_opened(run: Run) -> dict[str, Any]:
                     update_phase(run)
             run.flush_metrics()
             run.save()
+            final_curve_point(run)
         except KeyboardInterrupt:
             interrupted = True
             log.warning("interrupted: saving a checkpoint before exiting")
