@@ -5,7 +5,8 @@
 
 For each evaluation folder (``eval/``: the final checkpoint; ``eval_selected/``: the selected
 one) prints a Markdown table: one row per run (seed, update, episodes, crashes, collision rate,
-paper reward, speed, the greedy policy's action shares where the records counted them), the
+paper reward, speed, the greedy policy's action shares where the records counted them, the
+crashes that came after an NPC crash was on the road where the env reports it), the
 pooled row (mean ± std over all the runs' episodes, with the per-run means) and whether it
 meets the learning bar of the task (:func:`hanoiworld_jax.floors.floor_bar`). With
 ``--floors``, the scripted floors scored on the same seeds are printed below for comparison.
@@ -76,15 +77,15 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
         f"**{sub}/** ({task})",
         "",
         "| run | seed | update | episodes | crashes | collision rate | reward (paper) | "
-        "speed m/s | actions |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "speed m/s | actions | crashed after an NPC crash |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     pooled: list[EpisodeRecord] = []
     means: list[tuple[float, float]] = []
     for run_dir, info in zip(run_dirs, infos, strict=True):
         path = run_dir / sub / "episodes.jsonl"
         if not path.exists():
-            lines.append(f"| {run_dir.name} | {info['seed']} | – | 0 | – | – | – | – | – |")
+            lines.append(f"| {run_dir.name} | {info['seed']} | – | 0 | – | – | – | – | – | – |")
             continue
         records = read_records(path)
         summary = summarize(records)
@@ -95,7 +96,7 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
             f"| {run_dir.name} | {info['seed']} | {_update(run_dir, sub)} | {len(records)} | "
             f"{crashes} | {format_pm(summary['collision_rate'])} | "
             f"{format_pm(summary['reward_paper'], 2)} | {format_pm(summary['mean_speed'], 1)} | "
-            f"{format_actions(action_fractions(records, names))} |"
+            f"{format_actions(action_fractions(records, names))} | {_after_npc(records)} |"
         )
         pooled += records
         means.append((summary["collision_rate"]["mean"], summary["reward_paper"]["mean"]))
@@ -106,7 +107,8 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
     per_run = " / ".join(f"{c:.3f}, {r:.2f}" for c, r in means)
     lines.append(
         f"| **pooled** | | | {len(pooled)} | {crashes} | {format_pm(total['collision_rate'])} | "
-        f"{format_pm(total['reward_paper'], 2)} | {format_pm(total['mean_speed'], 1)} | |"
+        f"{format_pm(total['reward_paper'], 2)} | {format_pm(total['mean_speed'], 1)} | | "
+        f"{_after_npc(pooled)} |"
     )
     bar = floor_bar(task)
     lines += ["", f"Per-run means (collision rate, reward): {per_run}."]
@@ -117,6 +119,16 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
             f"{bar.reward_paper:.2f}): {'**met**' if met else 'not met'} by the pooled row."
         )
     return "\n".join(lines) + "\n", total
+
+
+def _after_npc(records: list[EpisodeRecord]) -> str:
+    """How many episodes crashed after an NPC crash was on the road (highway-env's NPCs
+    collide with each other; the roundabout's wrecks), ``k of n crashes`` (``–`` where the
+    records do not say)."""
+    if any(r.crashed_after_npc_crash is None for r in records):
+        return "–"
+    after = sum(bool(r.crashed_after_npc_crash) for r in records)
+    return f"{after} of {sum(bool(r.crashed) for r in records)}"
 
 
 def floors_table(path: Path, task: str) -> str:

@@ -85,6 +85,27 @@ def test_pool_runs__pools_episodes_over_runs_and_checks_the_bar(tmp_path, capsys
     assert "| b | 1 | 937 | 4 | 0 |" in capsys.readouterr().out
 
 
+def test_pool_runs__counts_the_crashes_after_an_npc_crash(tmp_path):
+    script = _script()
+
+    def episode(i: int, crashed: bool, npc: bool) -> dict:
+        record = _episode(100_000 + i, 30.0, crashed, None)
+        record.update(npc_crashed=npc, crashed_after_npc_crash=crashed and npc)
+        return record
+
+    # Seed 0: 2 crashes, 1 after a wreck; seed 1: 1 crash after a wreck, 1 wreck survived.
+    a = _run(tmp_path, "a", "roundabout-fast", 0, [episode(0, True, True), episode(1, True, False)])
+    b = _run(tmp_path, "b", "roundabout-fast", 1, [episode(0, True, True), episode(1, False, True)])
+    table, pooled = script.pool_table([a, b], "eval")
+    assert pooled["collision_rate"]["mean"] == pytest.approx(0.75)
+    assert table.splitlines()[4].endswith("| n/a | 1 of 2 |")
+    assert table.splitlines()[5].endswith("| n/a | 1 of 1 |")
+    assert "| **pooled** | | | 4 | 3 |" in table and "| | 2 of 3 |" in table
+    # Records of an env that does not say: a dash, not a count.
+    c = _run(tmp_path, "c", "roundabout-fast", 2, [_episode(100_000, 30.0, True, None)])
+    assert script.pool_table([c], "eval")[0].splitlines()[4].endswith("| n/a | – |")
+
+
 def test_pool_runs__refuses_runs_of_different_tasks_and_missing_paths(tmp_path):
     script = _script()
     a = _run(tmp_path, "a", "highway-fast", 0, [_episode(100_000, 90.0, False, None)])
