@@ -103,9 +103,8 @@ def test_async_eval__the_same_episodes_as_the_synchronous_run(runs):
     sync, async_ = evals(runs.sync), evals(runs.async_)
     for a, b in zip(sync, async_, strict=True):
         assert {k: a.get(k) for k in COMPARED} == {k: b.get(k) for k in COMPARED}
-        assert {k: v for k, v in a.items() if k.startswith("action/")} == {
-            k: v for k, v in b.items() if k.startswith("action/")
-        }
+        shares = [{k: v for k, v in r.items() if k.startswith("action/")} for r in (a, b)]
+        assert shares[0] == shares[1] and sum(shares[1].values()) == pytest.approx(1.0)
         update = int(a["updates"])
         episodes = [
             (d / "curve" / f"update_{update:07d}" / "episodes.jsonl").read_text()
@@ -225,7 +224,7 @@ def fake_episodes(monkeypatch):
         if float(params["w"]) < 0:
             raise RuntimeError("env exploded")
         summary = {"episodes": 1, "reward": {"mean": float(params["w"]), "std": 0.0}}
-        return summary, np.array([1, 0, 0, 0, 0])
+        return {**summary, "action_fractions": {"LANE_LEFT": 1.0, "IDLE": 0.0}}
 
     monkeypatch.setattr(curves, "_curve_episodes", episodes)
     monkeypatch.setattr(curves, "plot_learning_curve", lambda run_dir: None)

@@ -304,34 +304,30 @@ class CollectorActor:
         key: tuple[int, ...],
         items: Sequence[tuple[int, int, bool]],
         render: bool,
-    ) -> tuple[list[tuple[Any, list[np.ndarray] | None]], np.ndarray]:
+    ) -> list[tuple[Any, list[np.ndarray] | None]]:
         """Evaluation episodes with the greedy agent: ``items`` = (index, seed, video).
 
         Returns:
-            ([(record, frames or None)], the discrete actions' counts [A] over the episodes).
+            [(record, frames or None)]; each record counts its episode's discrete actions.
         """
         import jax
 
-        from hanoiworld_jax.training.curves import CountingEvalPolicy
         from hanoiworld_jax.training.policies import EvalAgentPolicy
         from hanoiworld_jax.training.run_eval import eval_env_factory
 
         params = self._fetch_params(params_box, version)
-        policy = CountingEvalPolicy(
-            EvalAgentPolicy(
-                self.agent,
-                self.act_fn,
-                params,
-                self.obs,
-                jax.numpy.asarray(key, jax.numpy.uint32),
-            ),
-            self.agent.action_spec.size,
+        policy = EvalAgentPolicy(
+            self.agent,
+            self.act_fn,
+            params,
+            self.obs,
+            jax.numpy.asarray(key, jax.numpy.uint32),
         )
         factory, _ = eval_env_factory(self.obs)
         cache = (eval_cfg.task, eval_cfg.reward, eval_cfg.action, render)
         if cache not in self._eval_envs:
             self._eval_envs[cache] = make_eval_env(eval_cfg, factory, render)
-        return run_items(self._eval_envs[cache], policy, eval_cfg, items), policy.counts
+        return run_items(self._eval_envs[cache], policy, eval_cfg, items)
 
     def close(self) -> None:
         if self.collector is not None:
@@ -441,7 +437,6 @@ class RayCollection:
         self._params_ref: Any = None
         self._params_version: int | None = None
         self._dropped_pending = 0
-        self.last_eval_counts: np.ndarray | None = None
         bundle = bundle_files(obs.bundle_path)
         cls = self.ray.remote(CollectorActor)
         self.actors = []
@@ -597,7 +592,7 @@ class RayCollection:
         render: bool,
     ) -> list[tuple[Any, list[np.ndarray] | None]]:
         """Evaluation episodes ``(index, seed, video)`` spread over the actors (round robin),
-        returned in index order; their action counts in ``last_eval_counts``. An actor lost
+        returned in index order. An actor lost
         here is restarted and its share rerun (an evaluation episode is a pure function of its
         seed and the parameters)."""
         box = self._params_box(params, params_version)
@@ -611,15 +606,11 @@ class RayCollection:
 
         pending = {submit(j): j for j, share in enumerate(shares) if share}
         out: list[tuple[Any, list[np.ndarray] | None]] = []
-        self.last_eval_counts = None
         while pending:
             ready, _ = self.ray.wait(list(pending), num_returns=1)
             j = pending.pop(ready[0])
             try:
-                records, counts = self.ray.get(ready[0])
-                out.extend(records)
-                total = self.last_eval_counts
-                self.last_eval_counts = counts if total is None else total + counts
+                out.extend(self.ray.get(ready[0]))
             except actor_errors() as error:
                 self._lost(j, error)
                 # Its collection envs went with it: their episodes count as dropped at the

@@ -49,7 +49,6 @@ import logging
 import threading
 import time
 import traceback
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,28 +91,6 @@ class ActionCounter:
         return actions
 
 
-class CountingEvalPolicy:
-    """The evaluation protocol's policy (``reset``, ``act``), counting its discrete actions."""
-
-    def __init__(self, policy: Any, num_actions: int) -> None:
-        self.policy = policy
-        self.counts = np.zeros(num_actions, np.int64)
-
-    def reset(self, seed: int) -> None:
-        self.policy.reset(seed)
-
-    def act(self, obs: np.ndarray, env: Any) -> Any:
-        action = self.policy.act(obs, env)
-        if isinstance(action, int | np.integer):
-            self.counts[int(action)] += 1
-        return action
-
-
-def _fractions(counts: np.ndarray, names: Sequence[str], prefix: str) -> dict[str, float]:
-    total = max(1, int(counts.sum()))
-    return {f"{prefix}{name}": float(c) / total for name, c in zip(names, counts, strict=True)}
-
-
 def evaluate_during_training(run: Any) -> dict[str, Any]:
     """One point of the learning curve: the greedy policy on the fixed held-out seeds.
 
@@ -127,7 +104,7 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
 
     cfg, sched, counters = run.cfg, run.sched, run.counters
     t0 = time.perf_counter()
-    summary, counts = _curve_episodes(
+    summary = _curve_episodes(
         cfg,
         run.agent,
         run.act_fn,
@@ -139,7 +116,7 @@ def evaluate_during_training(run: Any) -> dict[str, Any]:
         collection=run.collector,
         version=counters.updates,
     )
-    record = _curve_record(cfg, run.agent, counters.updates, summary, counts)
+    record = _curve_record(counters.updates, summary)
     # The run's cumulative seconds per phase at this point (timings.json's keys, this
     # evaluation included): with the record's wall-clock "time", where the time went by then.
     record.update({f"seconds/{k}": v for k, v in run.timings.items()})
@@ -172,19 +149,13 @@ def _curve_episodes(
     collection: Any,
     version: int,
     env_factory: Any = None,
-) -> tuple[dict[str, Any], np.ndarray]:
-    """The curve point's episodes on the curve seeds (``curve/update_<n>/``): (the summary,
-    the counts [A] of the actions the greedy policy took). Reads nothing of the run but
-    what it is given, so it may run in a thread beside the learner."""
+) -> dict[str, Any]:
+    """The curve point's episodes on the curve seeds (``curve/update_<n>/``): their summary
+    (with ``action_fractions``, from the episodes' own action counts). Reads nothing of the
+    run but what it is given, so it may run in a thread beside the learner."""
     from hanoiworld_jax.training.run_eval import evaluate_agent
 
-    counting: dict[str, CountingEvalPolicy] = {}
-
-    def wrap(policy: Any) -> Any:
-        counting["policy"] = CountingEvalPolicy(policy, agent.action_spec.size)
-        return counting["policy"]
-
-    summary = evaluate_agent(
+    return evaluate_agent(
         cfg,
         agent,
         act_fn,
@@ -195,28 +166,24 @@ def _curve_episodes(
         episodes=episodes,
         seed=cfg.curve_seed,
         video_episodes=0,
-        wrap=wrap,
         collection=collection,
         params_version=version,
         env_factory=env_factory,
     )
-    return summary, counting["policy"].counts
 
 
-def _curve_record(
-    cfg: Any, agent: Any, updates: int, summary: dict[str, Any], counts: np.ndarray
-) -> dict[str, Any]:
-    """The ``eval`` record of a curve point, without its ``seconds/<phase>`` fields."""
+def _curve_record(updates: int, summary: dict[str, Any]) -> dict[str, Any]:
+    """The ``eval`` record of a curve point, without its ``seconds/<phase>`` fields: the
+    summary's means and ``action/<name>``, the share of each action among the greedy
+    policy's decisions (discrete actions; counted per episode by ``run_episode``)."""
     record: dict[str, Any] = {"updates": updates, "episodes": summary["episodes"]}
     for key in ("reward", "reward_paper", "reward_env", "collision_rate", "mean_speed", "length"):
         stat = summary.get(key)
         if isinstance(stat, dict):
             record[key] = stat["mean"]
-    if agent.action_spec.discrete:
-        from hanoiworld_jax.envs import action_names
-
-        names = action_names(agent.action_spec.size, cfg.task)
-        record.update(_fractions(counts, names, "action/"))
+    fractions = summary.get("action_fractions")
+    if fractions:
+        record.update({f"action/{name}": share for name, share in fractions.items()})
     return record
 
 
@@ -327,7 +294,6 @@ class _Job:
     snapshot: CurveSnapshot
     thread: threading.Thread | None = None
     summary: dict[str, Any] | None = None
-    counts: np.ndarray | None = None
     error: BaseException | None = None
     traceback: str = ""
     seconds: float = 0.0
@@ -417,7 +383,7 @@ class AsyncCurveEvaluation:
         t0 = time.perf_counter()
         snapshot = job.snapshot
         try:
-            job.summary, job.counts = _curve_episodes(
+            job.summary = _curve_episodes(
                 cfg,
                 agent,
                 act_fn,
@@ -517,8 +483,8 @@ class AsyncCurveEvaluation:
             self._close_env()  # the next evaluation starts a fresh env
             return
         t0 = time.perf_counter()
-        assert job.summary is not None and job.counts is not None
-        record = _curve_record(run.cfg, run.agent, snapshot.updates, job.summary, job.counts)
+        assert job.summary is not None
+        record = _curve_record(snapshot.updates, job.summary)
         # The seconds per phase as they were at the snapshot, its update and env step: the
         # point is the state's, not the moment its evaluation finished.
         record.update({f"seconds/{k}": v for k, v in snapshot.timings.items()})
@@ -854,7 +820,6 @@ def plot_reward_calibration(data: dict[str, np.ndarray], path: str | Path, *, ta
 
 __all__ = [
     "ActionCounter",
-    "CountingEvalPolicy",
     "calibration_summary",
     "evaluate_during_training",
     "log_collect_actions",

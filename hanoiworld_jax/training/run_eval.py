@@ -68,7 +68,6 @@ def evaluate_agent(
     episodes: int | None = None,
     seed: int | None = None,
     video_episodes: int | None = None,
-    wrap: Callable[[Any], Any] | None = None,
     collection: Any = None,
     params_version: int = 0,
     env_factory: Callable[..., Any] | None = None,
@@ -78,8 +77,6 @@ def evaluate_agent(
     Args:
         episodes, seed, video_episodes: default the final evaluation's (the preset's episodes
             and video, ``cfg.eval_seed``); the evaluations during training pass their own.
-        wrap: wraps the evaluation policy (e.g. to count its actions: a wrapper with a
-            ``counts`` array gets the remote episodes' action counts added).
         collection: the run's collection backend; one with an ``evaluate`` method (Ray
             collector actors) runs the episodes, the records the same as here.
         params_version: the parameters' version (update count) for such a backend.
@@ -105,16 +102,11 @@ def evaluate_agent(
         render=True if needs_frames else None,
     )
     policy = EvalAgentPolicy(agent, act_fn, params, obs, key)
-    if wrap is not None:
-        policy = wrap(policy)
     runner = None
     if hasattr(collection, "evaluate"):
 
         def runner(items: list[tuple[int, int, bool]], render: bool) -> list[Any]:
-            results = collection.evaluate(eval_cfg, params, params_version, key, items, render)
-            if hasattr(policy, "counts") and collection.last_eval_counts is not None:
-                policy.counts += collection.last_eval_counts
-            return results
+            return collection.evaluate(eval_cfg, params, params_version, key, items, render)
 
     return run_evaluation(
         eval_cfg,
