@@ -213,8 +213,7 @@ def run_episode(
                 raise ValueError(
                     f"the policy returned action {np.asarray(action).item()!r}, outside the "
                     f"env's action space Discrete({counts.size}, start={discrete[1]}) "
-                    f"(episode seed {seed}): a "
-                    f"policy of this env must return an integer in "
+                    f"(episode seed {seed}): a policy of this env must return an integer in "
                     f"[{discrete[1]}, {discrete[1] + counts.size - 1}]"
                 )
             counts[slot] += 1

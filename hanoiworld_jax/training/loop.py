@@ -845,8 +845,8 @@ def train_update(
 def final_curve_point(run: Run) -> None:
     """The learning curve's last point at the final update, where ``eval_every`` does not
     divide it (quick: 250, 500, 750, then 875). Without it the curve and the checkpoint
-    selection never see the state the run ends with, and a last point a hundred updates before
-    the end can differ from the final evaluation by a crash rate of 0.3. The same evaluation as
+    selection never see the state the run ends with (HanoiWorld on merge-fast had collision
+    rate 0.40 at its last point, update 750 of 937, and 0.10 at the end). The same evaluation as
     every curve point (synchronous, or ``--async-eval``'s, joined when the run closes), so the
     final state can be the selected one. Skipped when the run already holds an ``eval`` record
     of this update (a finished run opened again with ``--resume``)."""
