@@ -96,7 +96,7 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
             f"| {run_dir.name} | {info['seed']} | {_update(run_dir, sub)} | {len(records)} | "
             f"{crashes} | {format_pm(summary['collision_rate'])} | "
             f"{format_pm(summary['reward_paper'], 2)} | {format_pm(summary['mean_speed'], 1)} | "
-            f"{format_actions(action_fractions(records, names))} | {_after_npc(records)} |"
+            f"{format_actions(action_fractions(records, names))} | {_after_npc(records, crashes)} |"
         )
         pooled += records
         means.append((summary["collision_rate"]["mean"], summary["reward_paper"]["mean"]))
@@ -108,7 +108,7 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
     lines.append(
         f"| **pooled** | | | {len(pooled)} | {crashes} | {format_pm(total['collision_rate'])} | "
         f"{format_pm(total['reward_paper'], 2)} | {format_pm(total['mean_speed'], 1)} | | "
-        f"{_after_npc(pooled)} |"
+        f"{_after_npc(pooled, crashes)} |"
     )
     bar = floor_bar(task)
     lines += ["", f"Per-run means (collision rate, reward): {per_run}."]
@@ -121,14 +121,13 @@ def pool_table(run_dirs: list[Path], sub: str) -> tuple[str, dict[str, Any] | No
     return "\n".join(lines) + "\n", total
 
 
-def _after_npc(records: list[EpisodeRecord]) -> str:
-    """How many episodes crashed after an NPC crash was on the road (highway-env's NPCs
-    collide with each other; the roundabout's wrecks), ``k of n crashes`` (``–`` where the
-    records do not say)."""
+def _after_npc(records: list[EpisodeRecord], crashes: int) -> str:
+    """How many of the ``crashes`` came after an NPC crash was on the road (highway-env's NPCs
+    collide with each other; the roundabout's wrecks), ``k of n`` (``–`` where the records do
+    not say)."""
     if any(r.crashed_after_npc_crash is None for r in records):
         return "–"
-    after = sum(bool(r.crashed_after_npc_crash) for r in records)
-    return f"{after} of {sum(bool(r.crashed) for r in records)}"
+    return f"{sum(bool(r.crashed_after_npc_crash) for r in records)} of {crashes}"
 
 
 def floors_table(path: Path, task: str) -> str:

@@ -208,10 +208,11 @@ def run_episode(
         action = policy.act(obs, env)
         if counts is not None:
             # Checked here: numpy would count a negative index at the far end, silently.
-            slot = int(np.asarray(action)) - discrete[1]
+            value = np.asarray(action).item()
+            slot = int(value) - discrete[1]
             if not 0 <= slot < counts.size:
                 raise ValueError(
-                    f"the policy returned action {np.asarray(action).item()!r}, outside the "
+                    f"the policy returned action {value!r}, outside the "
                     f"env's action space Discrete({counts.size}, start={discrete[1]}) "
                     f"(episode seed {seed}): a policy of this env must return an integer in "
                     f"[{discrete[1]}, {discrete[1] + counts.size - 1}]"
