@@ -128,6 +128,8 @@ def run_config(args: dict[str, Any], task: str, seed: int) -> dict[str, Any]:
         "warmup_steps",
         "train_ratio",
         "eval_episodes",
+        "overlap",
+        "async_eval",
     )
     bundles = args["encoder_bundle"]
     return {
@@ -207,6 +209,8 @@ def run_one(args: dict[str, Any], task: str, seed: int) -> dict[str, Any]:
             warmup_steps=args["warmup_steps"],
             train_ratio=args["train_ratio"],
             eval_episodes=args["eval_episodes"],
+            overlap=args["overlap"],
+            async_eval=args["async_eval"],
             progress=False,
         )
         load_start = _load()
@@ -346,6 +350,16 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--eval-episodes", type=int, default=None, help="final evaluation episodes (preset's)"
     )
     parser.add_argument(
+        "--overlap",
+        action="store_true",
+        help="train while a collector thread steps the envs (train's --overlap)",
+    )
+    parser.add_argument(
+        "--async-eval",
+        action="store_true",
+        help="run the evaluations during training beside the learner (train's --async-eval)",
+    )
+    parser.add_argument(
         "--encoder-bundle",
         action="append",
         default=[],
@@ -357,7 +371,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--root",
         type=Path,
         default=None,
-        help="run directories (default runs/time_to_floor/<agent>_<preset>_every<N>)",
+        help="run directories (default runs/time_to_floor/<agent>_<preset>_every<N>"
+        "[_overlap][_async])",
     )
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time (default 1)")
     parser.add_argument(
@@ -370,8 +385,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     args.encoder_bundle = _encoder_arg(args.encoder_bundle)
     if args.root is None:
+        mode = "_overlap" * args.overlap + "_async" * args.async_eval
         args.root = (
-            Path("runs/time_to_floor") / f"{args.agent}_{args.preset}_every{args.eval_every}"
+            Path("runs/time_to_floor") / f"{args.agent}_{args.preset}_every{args.eval_every}{mode}"
         )
     return args
 

@@ -328,3 +328,16 @@ def test_bench_time_to_floor__summarize_splits_the_wall_time(tmp_path):
     records[2] = {**records[2], "time": start + 75.0, "snapshot_time": start + 55.0}
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     assert bench.summarize(out, bar)["wall_s_to_floor"] == pytest.approx(30.0 + 55.0)
+
+
+def test_bench_time_to_floor__overlap_and_async_eval_name_their_root_and_config():
+    from benchmarks import bench_time_to_floor as bench
+
+    serial = bench.parse_args(["--tasks", "merge-fast"])
+    fast = bench.parse_args(["--tasks", "merge-fast", "--overlap", "--async-eval"])
+    assert serial.root.name == "hanoiworld_quick_every125"
+    assert fast.root.name == "hanoiworld_quick_every125_overlap_async"
+    # A finished serial run is not taken for an overlapped one (run_config is compared).
+    config = bench.run_config(vars(fast), "merge-fast", 0)
+    assert config["overlap"] is True and config["async_eval"] is True
+    assert bench.run_config(vars(serial), "merge-fast", 0) != config
