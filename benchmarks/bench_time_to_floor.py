@@ -73,13 +73,27 @@ RUN_DIR = "run"
 
 
 def split(wall_s: float, encoder_s: float, seconds: dict[str, float]) -> dict[str, float]:
-    """``encoder_s``, ``<phase>_s`` of :data:`PHASES` (from ``seconds``, missing ones 0),
-    any further ``<name>_s`` given in ``seconds``, and ``idle_s`` = wall - all of them."""
+    """The learner's wall time by phase: ``encoder_s``, ``<phase>_s`` of :data:`PHASES` (from
+    ``seconds``, missing ones 0), any further ``<name>_s`` given in ``seconds``, and ``idle_s``
+    = wall - all of them.
+
+    ``collect_s`` is what collection cost the learner. Serial, the loop's collect seconds;
+    with ``--overlap`` (``seconds`` holds ``learner_wait``) the learner's waits for data, and
+    the collector thread's own seconds, spent beside the training, are ``collect_thread_s``;
+    ``collector_wait_s`` (the thread's idle time) is off the learner's path too. Neither
+    enters the sum."""
+    seconds = dict(seconds)
+    beside: dict[str, float] = {}
+    if "learner_wait" in seconds:
+        beside["collect_thread_s"] = float(seconds.pop("collect", 0.0))
+        seconds["collect"] = seconds.pop("learner_wait")
+    if "collector_wait" in seconds:
+        beside["collector_wait_s"] = float(seconds.pop("collector_wait"))
     out = {"encoder_s": encoder_s}
     for name in (*PHASES, *(k for k in seconds if k not in PHASES)):
         out[f"{name}_s"] = float(seconds.get(name, 0.0))
     out["idle_s"] = wall_s - sum(out.values())
-    return out
+    return {**out, **beside}
 
 
 def _seconds(record: dict[str, Any]) -> dict[str, float]:

@@ -330,6 +330,24 @@ def test_bench_time_to_floor__summarize_splits_the_wall_time(tmp_path):
     assert bench.summarize(out, bar)["wall_s_to_floor"] == pytest.approx(30.0 + 55.0)
 
 
+def test_bench_time_to_floor__overlap_split_counts_the_learners_waits_not_the_thread():
+    from benchmarks.bench_time_to_floor import split
+
+    # Serial: the loop's collect seconds are on the learner's path.
+    serial = split(100.0, 10.0, {"collect": 30.0, "train": 40.0, "eval": 5.0})
+    assert serial["collect_s"] == 30.0 and serial["idle_s"] == pytest.approx(15.0)
+    # --overlap --async-eval: the thread collected 60 s beside 50 s of training; the learner
+    # waited 4 s for data and 3 s for an evaluation. The phases then sum to the wall time.
+    seconds = {"collect": 60.0, "train": 50.0, "sample": 2.0, "checkpoint": 1.0, "eval": 1.0,
+               "eval_wait": 3.0, "learner_wait": 4.0, "collector_wait": 25.0}  # fmt: skip
+    fast = split(80.0, 10.0, seconds)
+    assert fast["collect_s"] == 4.0 and fast["eval_wait_s"] == 3.0
+    assert fast["collect_thread_s"] == 60.0 and fast["collector_wait_s"] == 25.0
+    assert fast["idle_s"] == pytest.approx(80.0 - 10 - 4 - 50 - 2 - 1 - 1 - 3)
+    on_path = sum(v for k, v in fast.items() if k not in ("collect_thread_s", "collector_wait_s"))
+    assert on_path == pytest.approx(80.0)
+
+
 def test_bench_time_to_floor__overlap_and_async_eval_name_their_root_and_config():
     from benchmarks import bench_time_to_floor as bench
 
