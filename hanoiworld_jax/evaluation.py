@@ -131,6 +131,11 @@ class EvalConfig:
     """With --backend ray: a running cluster's address; default: start a local one."""
     ray_workers: int = 2
     """With --backend ray: evaluation actors (one CPU each)."""
+    workers: int = 1
+    """With --backend local and --run-dir: worker processes that step the episodes' envs (each
+    its own env; the agent acts for each in a thread of this process), so N episodes run at
+    once on N cores; the same records as 1 (one env in this process). Scripted policies read
+    the simulator and run with 1 only."""
 
     def __post_init__(self) -> None:
         # Without a run directory the defaults are fixed here; with one, evaluate_run fills
@@ -162,6 +167,13 @@ class EvalConfig:
             raise ValueError("--ray-address needs --backend ray")
         if self.ray_workers < 1:
             raise ValueError(f"ray_workers must be >= 1, got {self.ray_workers}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.workers > 1 and self.backend != "local":
+            raise ValueError(
+                "--workers is for --backend local (worker processes here); with --backend ray "
+                "give --ray-workers"
+            )
 
     @property
     def out_dir(self) -> Path:
@@ -386,6 +398,7 @@ def run_evaluation(
     progress: Callable[[int, EpisodeRecord], None] | None = None,
     env_factory: Callable[..., Any] | None = None,
     episode_runner: Callable[..., Iterable[tuple[EpisodeRecord, Any]]] | None = None,
+    policy_factory: Callable[[], Policy] | None = None,
 ) -> dict[str, Any]:
     """Runs ``cfg.episodes`` episodes and writes episodes.jsonl, summary.json, summary.md.
 
@@ -401,6 +414,9 @@ def run_evaluation(
             ``(items [(index, seed, video)], render) -> [(record, frames or None)]`` in index
             order, each record what :func:`run_episode` gives for that seed; ``policy`` and
             ``env_factory`` are then only checked here, not used.
+        policy_factory: with ``cfg.workers > 1``: a fresh policy like ``policy`` for each
+            worker thread (a policy keeps its episode's state); the envs are built by
+            ``env_factory`` in the worker processes (it must pickle).
 
     Returns:
         The summary dict (also written to ``out_dir/summary.json``).
@@ -461,7 +477,15 @@ def run_evaluation(
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     items = [(i, cfg.seed + i, i < cfg.video_episodes) for i in range(cfg.episodes)]
-    if episode_runner is None:
+    if episode_runner is None and cfg.workers > 1:
+        if policy_factory is None:
+            raise ValueError(
+                f"workers={cfg.workers} runs each worker's policy in a thread here, with its "
+                "env in a worker process: a scripted policy reads the simulator, so it runs "
+                "with --workers 1 (or --backend ray); a learned agent needs --run-dir"
+            )
+        episodes = _worker_episodes(cfg, env_factory, policy_factory, render, items)
+    elif episode_runner is None:
         episodes = _local_episodes(cfg, env_factory, policy, render, items)
     else:
         episodes = iter(episode_runner(items, render))
@@ -497,6 +521,8 @@ def run_evaluation(
         action_choice="sample" if cfg.sample else "mode",
         **({"checkpoint": cfg.checkpoint} if cfg.run_dir is not None else {}),
         first_seed=cfg.seed,
+        # Local envs at once (worker processes when > 1); None: another runner ran them.
+        workers=cfg.workers if episode_runner is None else None,
         wall_seconds=time.perf_counter() - start,
         env_steps=int(sum(r.length for r in records)),
     )
@@ -531,6 +557,88 @@ def _local_episodes(
             yield record, frames
     finally:
         env.close()
+
+
+def _worker_episodes(
+    cfg: EvalConfig,
+    env_factory: Callable[..., Any],
+    policy_factory: Callable[[], Policy],
+    render: bool,
+    items: Sequence[EpisodeItem],
+) -> Iterator[tuple[EpisodeRecord, list[np.ndarray] | None]]:
+    """The episodes on ``cfg.workers`` envs in spawned worker processes, in index order.
+
+    Each worker thread owns one :class:`~hanoiworld_jax.envs.worker_env.WorkerEnv` and one
+    policy from ``policy_factory`` and takes the next episode from a shared queue (a long
+    episode does not hold the others back); the generator yields the records in ``items``'
+    order as they finish. Each episode is reset by its own seed (env and policy), so its record
+    is the one :func:`_local_episodes` gives, whichever worker ran it. The first error in a
+    worker is raised here; the other workers stop after their current episode, and every
+    worker process is ended when the generator finishes or is closed.
+    """
+    import functools
+    import queue
+    import threading
+
+    from hanoiworld_jax.envs.worker_env import WorkerEnv
+
+    env_fn = functools.partial(
+        env_factory, cfg.task, reward=cfg.reward, action=cfg.action, render=render
+    )
+    todo: queue.SimpleQueue[EpisodeItem] = queue.SimpleQueue()
+    for item in items:
+        todo.put(item)
+    done: dict[int, tuple[EpisodeRecord, list[np.ndarray] | None]] = {}
+    errors: list[BaseException] = []
+    stop = threading.Event()
+    changed = threading.Condition()
+
+    def work() -> None:
+        env = None
+        try:
+            env = WorkerEnv(env_fn)
+            policy = policy_factory()
+            while not stop.is_set():
+                try:
+                    index, seed, video = todo.get_nowait()
+                except queue.Empty:
+                    return
+                frames: list[np.ndarray] | None = [] if video else None
+                record = run_episode(
+                    env, policy, seed=seed, index=index, reward_mode=cfg.reward, frames=frames
+                )
+                with changed:
+                    done[index] = (record, frames)
+                    changed.notify_all()
+        except BaseException as err:  # noqa: BLE001 - raised in the consumer's thread
+            with changed:
+                errors.append(err)
+                changed.notify_all()
+        finally:
+            if env is not None:
+                env.shutdown()
+
+    threads = [
+        threading.Thread(target=work, name=f"eval-worker-{k}", daemon=True)
+        for k in range(min(cfg.workers, len(items)))
+    ]
+    for thread in threads:
+        thread.start()
+    try:
+        for index, _, _ in items:
+            with changed:
+                while index not in done and not errors:
+                    if not any(t.is_alive() for t in threads):
+                        raise RuntimeError(f"the evaluation workers ended before episode {index}")
+                    changed.wait(timeout=1.0)
+                if errors:
+                    raise errors[0]
+                result = done.pop(index)
+            yield result
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join()
 
 
 def collision_std_error(summary: dict[str, Any]) -> float:

@@ -186,6 +186,65 @@ def test_run_episode__an_action_outside_the_discrete_space_is_named(tmp_path):
     assert run_episode(env, SeedPolicy(), seed=1).action_counts == [1, 1, 2]
 
 
+def counting_env_in_a_worker(*args, **kwargs):
+    """A CountingEnv with a Discrete(3) space, built in a spawned worker (module level: it
+    pickles). Even seeds step slowly, so the episodes finish out of index order."""
+    import time
+
+    import gymnasium
+
+    class SlowEvenSeeds(CountingEnv):
+        def step(self, action):
+            if self.seed % 2 == 0:
+                time.sleep(0.02)
+            return super().step(action)
+
+    env = SlowEvenSeeds()
+    env.action_space = gymnasium.spaces.Discrete(3)
+    return env
+
+
+class BoomAtSeed13(SeedPolicy):
+    def act(self, obs, env):
+        if self.seeds[-1] == 13:
+            raise RuntimeError("boom at seed 13")
+        return super().act(obs, env)
+
+
+def test_run_evaluation__worker_processes_give_the_records_of_one_env(tmp_path):
+    import multiprocessing
+
+    kwargs = dict(task="fake", policy="seeded", episodes=7, seed=10)
+    one = EvalConfig(out=tmp_path / "one", **kwargs)
+    run_evaluation(one, policy=SeedPolicy(), env_factory=counting_env_in_a_worker)
+    two = EvalConfig(out=tmp_path / "two", workers=2, **kwargs)
+    summary = run_evaluation(
+        two, policy=SeedPolicy(), env_factory=counting_env_in_a_worker, policy_factory=SeedPolicy
+    )
+    # Each episode is reset by its seed in its own worker and policy: the same records, in
+    # index order (the action counts and speeds depend on every action taken).
+    assert (tmp_path / "two" / "episodes.jsonl").read_text() == (
+        tmp_path / "one" / "episodes.jsonl"
+    ).read_text()
+    assert summary["seeds"] == list(range(10, 17))
+    assert summary["action_fractions"] is not None
+    assert not multiprocessing.active_children()  # every worker process ended
+
+    # A worker's error reaches the caller; the other worker stops, its process ends.
+    boom = EvalConfig(out=tmp_path / "boom", workers=2, **kwargs)
+    with pytest.raises(RuntimeError, match="boom at seed 13"):
+        run_evaluation(
+            boom,
+            policy=SeedPolicy(),
+            env_factory=counting_env_in_a_worker,
+            policy_factory=BoomAtSeed13,
+        )
+    assert not multiprocessing.active_children()
+    # A scripted policy reads the simulator here: it cannot act for a worker's env.
+    with pytest.raises(ValueError, match="scripted policy reads the simulator"):
+        run_evaluation(boom, policy=SeedPolicy(), env_factory=counting_env_in_a_worker)
+
+
 def test_action_fractions__driving_names_and_mismatched_counts():
     from hanoiworld_jax.envs import action_names
     from hanoiworld_jax.evaluation import EpisodeRecord, action_fractions
@@ -221,6 +280,10 @@ def test_eval_config__rejects_bad_values():
         EvalConfig(reward="shaped")
     with pytest.raises(ValueError, match="--sample is for a trained agent"):
         EvalConfig(sample=True)
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        EvalConfig(workers=0)
+    with pytest.raises(ValueError, match="give --ray-workers"):
+        EvalConfig(workers=2, backend="ray")
 
 
 def test_summarize__empty_is_an_error():

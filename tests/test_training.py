@@ -225,7 +225,10 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     run_dir = tmp_path / "run"
     # A size override: evaluate_run must rebuild the overridden network to restore it.
     sizes = overrides_class(AgentConfig)(world_model=overrides_class(WorldModelConfig)(deter=24))
-    train(debug_config(run_dir, bundle, env_steps=40, agent_config=sizes))
+    # The final evaluation's env in a worker process (eval_workers 2; its one episode): the
+    # records are compared with evaluate_run's, one env in this process, below.
+    train(debug_config(run_dir, bundle, env_steps=40, agent_config=sizes, eval_workers=2))
+    assert json.loads((run_dir / "eval" / "summary.json").read_text())["workers"] == 2
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["agent"]["world_model"]["deter"] == 24
     assert saved["agent_overrides"] == {"agent_config.world_model.deter": 24}
@@ -243,6 +246,15 @@ def test_evaluate_run__reloads_the_trained_agent_on_new_seeds(tmp_path, bundle):
     assert again["seeds"] == [100_000]
     assert (tmp_path / "a" / "episodes.jsonl").read_text() == (
         run_dir / "eval" / "episodes.jsonl"
+    ).read_text()
+    # Two episodes at once, each env in a worker process and the agent in a thread per
+    # worker: the records of one env here.
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        cfg = EvalConfig(run_dir=run_dir, episodes=2, seed=100_000, workers=workers, out=out)
+        assert evaluate_run(cfg)["episodes"] == 2
+    assert (tmp_path / "w2" / "episodes.jsonl").read_text() == (
+        tmp_path / "w1" / "episodes.jsonl"
     ).read_text()
     # --sample draws the actions (seeded per episode: the same records twice), in its own dir.
     sampled = [

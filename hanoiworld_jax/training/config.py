@@ -68,6 +68,10 @@ class RunPreset:
     terminal_fraction: float = 0.0
     """Share of each replayed batch's windows drawn among those holding a terminal step (a
     crash); 0 is DreamerV3's uniform replay (``TransitionQueue.sample``)."""
+    eval_workers: int = 1
+    """Episodes at once in the final and the selected checkpoint's evaluations (each env in a
+    worker process, the agent acting in a thread per worker; ``EvalConfig.workers``): the
+    same records as 1, in about 1/N of the time on N free cores once training has ended."""
 
 
 RUN_PRESETS: dict[str, RunPreset] = {
@@ -98,6 +102,9 @@ RUN_PRESETS: dict[str, RunPreset] = {
         log_every=10,
         eval_every=250,
         curve_episodes=5,
+        # 2 x 50 final episodes took 7 min of a 15 min run in one process (highway-fast, 34
+        # env steps/s); the learner is done by then, so both cores step envs.
+        eval_workers=2,
         # Half of each batch's windows hold a crash: with the world model at lr 1e-3 the heads
         # then know the crash when it happens (highway-fast seed 0: reward -5 -> -4.85, continue
         # 0.01 at crash steps) where uniform windows left the continue head at 0.42 there and
@@ -117,6 +124,7 @@ RUN_PRESETS: dict[str, RunPreset] = {
         eval_episodes=100,
         checkpoint_every=500,
         log_every=20,
+        eval_workers=2,
     ),
 }
 # Twice quick's env steps at twice its train ratio (3750 updates against 875), quick's networks
@@ -209,6 +217,10 @@ class TrainConfig:
     """Override the preset's interval (updates) of the evaluation during training; 0: none."""
     curve_episodes: int | None = None
     """Override the preset's episodes per evaluation during training."""
+    eval_workers: int | None = None
+    """Override the preset's episodes at once in the final and selected evaluations (worker
+    processes; 1: one env in this process, as the evaluations during training). With
+    --collector ray the collector actors run them instead."""
     curve_seed: int = 200_000
     """First seed of the evaluation episodes during training (the same seeds every time, and
     neither training's (< 100000) nor the final evaluation's)."""
@@ -265,6 +277,7 @@ class TrainConfig:
             "eval_episodes",
             "checkpoint_every",
             "curve_episodes",
+            "eval_workers",
         ):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -366,6 +379,7 @@ class TrainConfig:
                 "eval_every",
                 "curve_episodes",
                 "terminal_fraction",
+                "eval_workers",
             )
             if getattr(self, name) is not None
         }

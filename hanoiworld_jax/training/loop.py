@@ -906,6 +906,7 @@ def evaluate_selected(run: Run) -> dict[str, Any] | None:
         video_episodes=0,
         collection=run.collector,
         params_version=int(point["updates"]),
+        workers=run.sched.eval_workers,
     )
     run.timings["eval"] = run.timings.get("eval", 0.0) + time.perf_counter() - t0
     summary["selected_update"] = int(point["updates"])
@@ -1013,6 +1014,7 @@ def _train_opened(run: Run) -> dict[str, Any]:
             out=run.run_dir / "eval",
             collection=run.collector,
             params_version=run.counters.updates,
+            workers=run.sched.eval_workers,
         )
         selected = evaluate_selected(run)
         write_json_atomic(

@@ -71,6 +71,7 @@ def evaluate_agent(
     collection: Any = None,
     params_version: int = 0,
     env_factory: Callable[..., Any] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Greedy-policy evaluation on held-out seeds through the common harness.
 
@@ -83,6 +84,10 @@ def evaluate_agent(
         env_factory: builds the env of the local episodes, called as ``make_task_env`` is
             (default: the observation's, :func:`eval_env_factory`); the asynchronous
             evaluation during training passes one whose env lives in a worker process.
+        workers: local episodes at once, each env in a worker process and its policy in a
+            thread here (``EvalConfig.workers``; the same records as 1); the final and the
+            selected checkpoint's evaluations pass the preset's ``eval_workers``. Not used
+            when ``collection`` runs the episodes.
     """
     from hanoiworld_jax.evaluation import EvalConfig, run_evaluation
 
@@ -100,8 +105,13 @@ def evaluate_agent(
         video_episodes=sched.video_episodes if video_episodes is None else video_episodes,
         # The frame agents always need frames; the kinematics control only for its videos.
         render=True if needs_frames else None,
+        workers=1 if hasattr(collection, "evaluate") else workers,
     )
-    policy = EvalAgentPolicy(agent, act_fn, params, obs, key)
+
+    def policy_factory() -> EvalAgentPolicy:
+        return EvalAgentPolicy(agent, act_fn, params, obs, key)
+
+    policy = policy_factory()
     runner = None
     if hasattr(collection, "evaluate"):
 
@@ -115,6 +125,7 @@ def evaluate_agent(
         needs_frames=needs_frames,
         env_factory=env_factory,
         episode_runner=runner,
+        policy_factory=policy_factory,
     )
 
 
@@ -247,9 +258,12 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
     # The run's own eval key, not one from the episode seeds: the final evaluation's seeds
     # then give its episodes again (each episode folds its seed into the key).
     key_eval = run_keys(train_cfg.seed)[3]
-    policy = EvalAgentPolicy(
-        agent, api.make_act_fn(agent), state.params, obs, key_eval, sample=eval_cfg.sample
-    )
+    act_fn = api.make_act_fn(agent)
+
+    def policy_factory() -> EvalAgentPolicy:
+        return EvalAgentPolicy(agent, act_fn, state.params, obs, key_eval, sample=eval_cfg.sample)
+
+    policy = policy_factory()
     cfg = dataclasses.replace(eval_cfg, out=eval_cfg.out_dir)
     env_factory, needs_frames = eval_env_factory(obs, train_cfg.action_repeat)
     runner = None
@@ -283,4 +297,5 @@ def evaluate_run(eval_cfg: Any) -> dict[str, Any]:
         needs_frames=needs_frames,
         env_factory=env_factory,
         episode_runner=runner,
+        policy_factory=policy_factory,
     )
