@@ -549,14 +549,20 @@ def _local_episodes(
     """The episodes one after the other on one env in this process (the default runner)."""
     env = env_factory(cfg.task, reward=cfg.reward, action=cfg.action, render=render)
     try:
-        for index, seed, video in items:
-            frames: list[np.ndarray] | None = [] if video else None
-            record = run_episode(
-                env, policy, seed=seed, index=index, reward_mode=cfg.reward, frames=frames
-            )
-            yield record, frames
+        for item in items:
+            yield _episode(cfg, env, policy, item)
     finally:
         env.close()
+
+
+def _episode(
+    cfg: EvalConfig, env: Any, policy: Policy, item: EpisodeItem
+) -> tuple[EpisodeRecord, list[np.ndarray] | None]:
+    """One item's episode: its record, and its frames when the item asks for a video."""
+    index, seed, video = item
+    frames: list[np.ndarray] | None = [] if video else None
+    record = run_episode(env, policy, seed=seed, index=index, reward_mode=cfg.reward, frames=frames)
+    return record, frames
 
 
 def _worker_episodes(
@@ -600,15 +606,12 @@ def _worker_episodes(
             policy = policy_factory()
             while not stop.is_set():
                 try:
-                    index, seed, video = todo.get_nowait()
+                    item = todo.get_nowait()
                 except queue.Empty:
                     return
-                frames: list[np.ndarray] | None = [] if video else None
-                record = run_episode(
-                    env, policy, seed=seed, index=index, reward_mode=cfg.reward, frames=frames
-                )
+                result = _episode(cfg, env, policy, item)
                 with changed:
-                    done[index] = (record, frames)
+                    done[item[0]] = result
                     changed.notify_all()
         except BaseException as err:  # noqa: BLE001 - raised in the consumer's thread
             with changed:
