@@ -287,7 +287,19 @@ class TransitionQueue:
         """Bytes reserved by the ring buffers (the full capacity, filled or not)."""
         return int(sum(array.nbytes for array in self._data.values()))
 
-    def sample(self, batch_size: int, length: int, terminal_fraction: float = 0.0) -> Batch:
+    def counts(self) -> np.ndarray:
+        """Steps ever added per stream, evicted ones included: ``[num_streams]`` int64 (a copy).
+        A snapshot to pass to :meth:`sample` as ``visible``."""
+        with self._lock:
+            return self._count.copy()
+
+    def sample(
+        self,
+        batch_size: int,
+        length: int,
+        terminal_fraction: float = 0.0,
+        visible: np.ndarray | None = None,
+    ) -> Batch:
         """Samples windows of consecutive steps, uniformly over all valid windows.
 
         Windows are drawn with replacement; each lies inside one stream's stored steps.
@@ -303,6 +315,13 @@ class TransitionQueue:
             batch_size: B, windows per batch.
             length: T, steps per window.
             terminal_fraction: share of the windows that contain a terminal step, in [0, 1].
+            visible: a :meth:`counts` snapshot ``[num_streams]``: sample only among the steps
+                added before it, as if the later ones (a collect chunk still in flight in
+                another thread) were not there yet. The draws are then the same whatever the
+                writer added since, so a learner that passes the steps it has counted samples
+                the same batches however far the collector has got (while the ring has not
+                evicted since the snapshot: eviction is by the steps added now). None: every
+                stored step.
 
         Returns:
             One ``[B, T, ...]`` array per key (``frame: [B, T, 64, 64, 3] uint8``,
@@ -319,7 +338,10 @@ class TransitionQueue:
                 f"(capacity {self.capacity} / {self.num_streams} streams); raise capacity."
             )
         with self._lock:
-            stored = np.minimum(self._count, self.stream_capacity)
+            # Stream s's samplable steps: logical indices [oldest, end), oldest by eviction now.
+            oldest = self._count - np.minimum(self._count, self.stream_capacity)
+            end = self._count if visible is None else self._visible_end(visible)
+            stored = np.maximum(end - oldest, 0)
             windows = np.maximum(stored - length + 1, 0)
             total = int(windows.sum())
             if total == 0:
@@ -329,7 +351,7 @@ class TransitionQueue:
                 )
             n_terminal = int(round(terminal_fraction * batch_size))
             stream_t, start_t = (
-                self._terminal_windows(n_terminal, length, stored)
+                self._terminal_windows(n_terminal, length, oldest, end)
                 if n_terminal
                 else (np.zeros(0, np.int64), np.zeros(0, np.int64))
             )
@@ -338,29 +360,46 @@ class TransitionQueue:
             ends = np.cumsum(windows)
             stream = np.searchsorted(ends, flat, side="right")
             offset = flat - (ends - windows)[stream]
-            start = self._count[stream] - stored[stream] + offset
+            start = oldest[stream] + offset
             stream = np.concatenate([stream_t, stream])
             start = np.concatenate([start_t, start])
             positions = (start[:, None] + np.arange(length)) % self.stream_capacity
             rows = stream[:, None]
             return {key: array[rows, positions] for key, array in self._data.items()}
 
+    def _visible_end(self, visible: np.ndarray) -> np.ndarray:
+        """``visible`` checked against the steps added: ``[num_streams]`` int64. Lock held."""
+        visible = np.asarray(visible)
+        if visible.shape != self._count.shape or not np.issubdtype(visible.dtype, np.integer):
+            raise ValueError(
+                f"visible must be an integer counts() snapshot of shape {self._count.shape}, "
+                f"got {visible.dtype} {visible.shape}."
+            )
+        if np.any(visible < 0) or np.any(visible > self._count):
+            raise ValueError(
+                f"visible {visible.tolist()} is not a snapshot of this queue: it holds "
+                f"{self._count.tolist()} steps per stream (a snapshot never exceeds them)."
+            )
+        return visible.astype(np.int64)
+
     def _terminal_windows(
-        self, n: int, length: int, stored: np.ndarray
+        self, n: int, length: int, oldest: np.ndarray, end: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``n`` windows holding a terminal step: (stream [n], logical start index [n]); empty
-        arrays when no stream long enough for a window holds a terminal step. Lock held."""
+        """``n`` windows holding a terminal step among each stream's logical steps
+        ``[oldest, end)``: (stream [n], logical start index [n]); empty arrays when no stream
+        long enough for a window holds one there. Lock held."""
         terminal = self._data["is_terminal"]
         # Streams too short for one window cannot give one; unfilled ring slots are False.
-        rows, ring = np.nonzero(terminal & (stored >= length)[:, None])
+        rows, ring = np.nonzero(terminal & (end - oldest >= length)[:, None])
+        step = oldest[rows] + (ring - oldest[rows]) % self.stream_capacity  # logical index
+        keep = step < end[rows]  # not the steps added after a ``visible`` snapshot
+        rows, step = rows[keep], step[keep]
         if len(rows) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        oldest = self._count[rows] - stored[rows]
-        step = oldest + (ring - oldest) % self.stream_capacity  # logical index of the step
         pick = self._rng.integers(0, len(rows), size=n)
-        rows, step, oldest = rows[pick], step[pick], oldest[pick]
-        low = np.maximum(oldest, step - length + 1)
-        high = np.minimum(step, self._count[rows] - length)  # inclusive: window inside stored
+        rows, step = rows[pick], step[pick]
+        low = np.maximum(oldest[rows], step - length + 1)
+        high = np.minimum(step, end[rows] - length)  # inclusive: window inside [oldest, end)
         start = low + (self._rng.random(n) * (high - low + 1)).astype(np.int64)
         return rows.astype(np.int64), start
 
@@ -481,6 +520,15 @@ class Prefetcher:
             ``jax.device_put``), so that work also overlaps the learner's step.
         terminal_fraction: share of each batch's windows that hold a terminal step
             (:meth:`TransitionQueue.sample`).
+        visible: optional function, called in the caller's thread, that returns the
+            :meth:`TransitionQueue.counts` snapshot the learner may sample from (the steps it
+            has counted). With it, batch i is drawn from the snapshot taken when batch
+            i - ``depth`` was handed out (at construction for the first ``depth``), and the
+            thread draws exactly one batch per snapshot: the batches no longer depend on how
+            far another thread's writes have got when the thread draws, so a run whose
+            collector writes while the learner trains (``--overlap``) samples the same
+            batches every time. Without it, each batch holds whatever the queue held when the
+            thread drew it (the serial loop, where nothing writes while it trains).
 
     An exception in the thread (for example too few steps to sample) is re-raised by the next
     :meth:`next` call; the thread then stops.
@@ -494,9 +542,16 @@ class Prefetcher:
         depth: int = 2,
         transform: Callable[[Batch], Any] | None = None,
         terminal_fraction: float = 0.0,
+        visible: Callable[[], np.ndarray] | None = None,
     ):
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}.")
+        self._visible = visible
+        self._snapshots: queue_lib.Queue | None = None
+        if visible is not None:
+            self._snapshots = queue_lib.Queue()
+            for _ in range(depth):
+                self._snapshots.put(np.asarray(visible()).copy())
         self._queue = queue
         self._batch_size = batch_size
         self._length = length
@@ -518,10 +573,26 @@ class Prefetcher:
                 continue
         return False
 
+    def _next_snapshot(self) -> tuple[bool, np.ndarray | None]:
+        """(False, None) once closed; else (True, the snapshot of the next batch or None)."""
+        if self._snapshots is None:
+            return not self._stop.is_set(), None
+        while not self._stop.is_set():
+            try:
+                return True, self._snapshots.get(timeout=0.05)
+            except queue_lib.Empty:
+                continue
+        return False, None
+
     def _run(self) -> None:
         try:
-            while not self._stop.is_set():
-                batch = self._queue.sample(self._batch_size, self._length, self._terminal_fraction)
+            while True:
+                going, visible = self._next_snapshot()
+                if not going:
+                    return
+                batch = self._queue.sample(
+                    self._batch_size, self._length, self._terminal_fraction, visible=visible
+                )
                 if self._transform is not None:
                     batch = self._transform(batch)
                 if not self._put(batch):
@@ -545,6 +616,8 @@ class Prefetcher:
         if isinstance(item, _ThreadError):
             self._failed = item.error
             raise item.error
+        if self._snapshots is not None:
+            self._snapshots.put(np.asarray(self._visible()).copy())  # batch i + depth's
         return item
 
     __next__ = next

@@ -30,8 +30,14 @@ class FakeCollection:
     """Writes ``calls * num_envs`` steps into the queue, one call at a time with a short sleep,
     and checks the collector is never more than one chunk ahead of the serial loop."""
 
-    def __init__(self, queue: TransitionQueue, num_envs: int, fail_at: int | None = None):
-        self.queue, self.num_envs, self.fail_at = queue, num_envs, fail_at
+    def __init__(
+        self,
+        queue: TransitionQueue,
+        num_envs: int,
+        fail_at: int | None = None,
+        call_s: float = 0.0005,
+    ):
+        self.queue, self.num_envs, self.fail_at, self.call_s = queue, num_envs, fail_at, call_s
         self.run: loop.Run | None = None
         self.chunks = 0
         self.threads: set[str] = set()
@@ -57,16 +63,17 @@ class FakeCollection:
         for i in range(calls):
             if self.fail_at == self.chunks and i == 2:
                 raise RuntimeError("env exploded")
+            # action: the step's index in its stream (the train step checks it was counted).
             step = {
                 "embed": np.zeros((self.num_envs, 3), np.float16),
-                "action": np.zeros(self.num_envs, np.int32),
+                "action": self.queue.counts().astype(np.int32),
                 "reward": np.zeros(self.num_envs, np.float32),
                 "is_first": np.zeros(self.num_envs, bool),
                 "is_last": np.zeros(self.num_envs, bool),
                 "is_terminal": np.zeros(self.num_envs, bool),
             }
             self.queue.add_batch(step)
-            time.sleep(0.0005)
+            time.sleep(self.call_s)
         return CollectResult([], None)
 
     def close(self):
@@ -110,8 +117,14 @@ class FakeLogger:
 
 
 def fake_run(
-    tmp_path: Path, fail_at: int | None = None, learner_s: float = 0.0, **schedule
+    tmp_path: Path,
+    fail_at: int | None = None,
+    learner_s: float = 0.0,
+    call_s: float = 0.0005,
+    **schedule,
 ) -> loop.Run:
+    """A run of the fake collector and train step; ``run.batches`` lists the ``action`` array
+    of every batch the train step got, in order."""
     sched = dataclasses.replace(RUN_PRESETS["debug"], **schedule)
     queue = TransitionQueue(
         sched.replay_capacity,
@@ -119,7 +132,7 @@ def fake_run(
         {"embed": ((3,), np.float16), "action": ((), np.int32)},
         0,
     )
-    collection = FakeCollection(queue, sched.num_envs, fail_at)
+    collection = FakeCollection(queue, sched.num_envs, fail_at, call_s)
     checkpointer = FakeCheckpointer(tmp_path)
     checkpointer.queue = queue
     (tmp_path / loop.REPLAY_DIR).mkdir(parents=True, exist_ok=True)
@@ -129,6 +142,9 @@ def fake_run(
         run = holder["run"]
         # The learner never runs ahead of the ratio for the env steps counted.
         assert run.counters.updates < loop.update_target(run, stored=run.counters.env_steps)
+        # Every sampled step was counted: none of a chunk still in flight.
+        assert batch["action"].max() < run.counters.env_steps // run.sched.num_envs
+        run.batches.append(np.array(batch["action"]))
         time.sleep(learner_s)
         return {"version": state["version"] + 1}, {"finite": 1.0}
 
@@ -157,6 +173,7 @@ def fake_run(
         return SimpleNamespace(params=params), metrics
 
     run.train_step = step
+    run.batches = []
     holder["run"] = run
     collection.run = run
     return run
@@ -208,6 +225,23 @@ def test_overlap__same_updates_as_serial_and_every_checkpoint_pairs_its_queue(
     assert run.timings["learner_wait"] > 0
     if learner_s:
         assert run.timings["collector_wait"] > 0 and max(r["params_lag"] for r in records) > 0
+
+
+@pytest.mark.parametrize(("schedule", "learner_s"), SCHEDULES[:1] + SCHEDULES[2:])
+def test_overlap__the_same_batches_whatever_the_threads_timing(tmp_path, schedule, learner_s):
+    # A learner slower than the collector, then one faster with a slower collector: the joins
+    # fall at the same updates, and every batch is drawn from the steps counted, so the runs
+    # train on the same batches (before the counted snapshot, batches held whatever part of
+    # the chunk in flight the collector had written: two runs of a seed differed).
+    runs = []
+    for i, (learner, call) in enumerate([(learner_s, 0.0005), (0.0, 0.002)]):
+        run = fake_run(tmp_path / str(i), learner_s=learner, call_s=call, **schedule)
+        overlap.train_overlapped(run)
+        runs.append(run)
+    first, second = runs
+    assert len(first.batches) == len(second.batches) == first.counters.updates > 0
+    for a, b in zip(first.batches, second.batches, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_overlap__collector_error_stops_the_run_and_nothing_is_saved_after_it(tmp_path):

@@ -152,6 +152,75 @@ def test_queue__terminal_fraction_without_terminals_or_zero_samples_uniformly():
         a.sample(2, 3, terminal_fraction=1.5)
 
 
+def test_queue__visible_snapshot_samples_as_if_later_steps_were_not_there():
+    # Two queues of one seed: ``later`` gets more steps (a terminal among them) after the
+    # snapshot; sampling it with the snapshot draws what ``early`` draws with none.
+    early, later = make_queue(capacity=200, seed=9), make_queue(capacity=200, seed=9)
+    _with_terminals(early, 40, {(0, 5), (1, 30)})
+    _with_terminals(later, 40, {(0, 5), (1, 30)})
+    snapshot = later.counts()
+    np.testing.assert_array_equal(snapshot, [40, 40])
+    for index in range(40, 55):  # "in flight": a terminal at (0, 50) the snapshot never saw
+        for stream in range(2):
+            values = step(stream, index)
+            values["is_terminal"] = values["is_last"] = (stream, index) == (0, 50)
+            later.add(values, stream)
+    for fraction in (0.0, 0.5, 1.0):
+        for _ in range(20):
+            want = early.sample(8, 6, terminal_fraction=fraction)
+            got = later.sample(8, 6, terminal_fraction=fraction, visible=snapshot)
+            for key in want:
+                np.testing.assert_array_equal(got[key], want[key])
+            assert (got["action"] % 1000 < 40).all()
+    # Without a snapshot the later steps are drawn: a snapshot of now draws as ``visible=None``.
+    a, b = make_queue(seed=3), make_queue(seed=3)
+    _with_terminals(a, 6, {(1, 4)})
+    _with_terminals(b, 6, {(1, 4)})
+    for _ in range(5):
+        np.testing.assert_array_equal(
+            a.sample(7, 3, terminal_fraction=0.5)["action"],
+            b.sample(7, 3, terminal_fraction=0.5, visible=b.counts())["action"],
+        )
+    with pytest.raises(ValueError, match="not a snapshot of this queue"):
+        a.sample(2, 3, visible=np.array([6, 7]))
+    with pytest.raises(ValueError, match="counts\\(\\) snapshot of shape"):
+        a.sample(2, 3, visible=np.array([6]))
+
+
+def test_prefetcher__with_visible_draws_the_same_batches_whatever_a_writer_adds():
+    # Batch i is drawn from the snapshot taken when batch i - depth was handed out; a writer
+    # thread adding steps meanwhile changes nothing.
+    def batches(write_while_reading: bool) -> list[np.ndarray]:
+        queue = make_queue(capacity=400, num_streams=2, seed=11)
+        fill(queue, 20)
+        counted = {"counts": queue.counts()}
+
+        def writer() -> None:
+            for index in range(20, 150):
+                for stream in range(2):
+                    queue.add(step(stream, index), stream)
+
+        thread = threading.Thread(target=writer)
+        if write_while_reading:
+            thread.start()
+        out = []
+        with Prefetcher(queue, 4, 3, depth=2, visible=lambda: counted["counts"]) as prefetcher:
+            for i in range(12):
+                out.append(prefetcher.next()["action"])
+                if i == 5:  # the learner counts the written steps: batches 8 on may hold them
+                    if write_while_reading:
+                        thread.join()
+                    else:
+                        writer()
+                    counted["counts"] = queue.counts()
+        return out
+
+    quiet, busy = batches(False), batches(True)
+    np.testing.assert_array_equal(np.stack(quiet), np.stack(busy))
+    assert all((b % 1000 < 20).all() for b in quiet[:8])
+    assert any((b % 1000 >= 20).any() for b in quiet[8:])
+
+
 def test_queue__too_few_steps_raise_clear_errors():
     queue = make_queue(capacity=12, num_streams=2)
     fill(queue, 2)

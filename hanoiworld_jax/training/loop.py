@@ -784,8 +784,13 @@ def update_phase(run: Run) -> None:
     show_progress(run)
 
 
-def open_prefetcher(run: Run) -> Any:
-    """A :class:`~hanoiworld_jax.replay.Prefetcher` of the run's replay batches ``[B, T]``."""
+def open_prefetcher(run: Run, visible: Any = None) -> Any:
+    """A :class:`~hanoiworld_jax.replay.Prefetcher` of the run's replay batches ``[B, T]``.
+
+    Args:
+        visible: the prefetcher's ``visible`` (the overlapped loop's counted steps); None in
+            the serial loop, where nothing writes to the queue while it trains.
+    """
     from hanoiworld_jax.replay import Prefetcher
 
     return Prefetcher(
@@ -794,6 +799,7 @@ def open_prefetcher(run: Run) -> Any:
         run.agent.cfg.seq_len,
         depth=2,
         terminal_fraction=run.sched.terminal_fraction,
+        visible=visible,
     )
 
 

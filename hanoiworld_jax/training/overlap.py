@@ -15,9 +15,13 @@ The rules, and why:
   is thread-safe: one lock per method, :mod:`hanoiworld_jax.replay`), but the run's counters
   take them only when this thread joins the chunk. :func:`~.loop.update_target` reads those
   counters (and the queue length at that join), so the learner never runs ahead of the train
-  ratio for the env steps counted: it waits for the chunk instead. (Its batches may already
-  hold steps of the chunk in flight, fresher data, as a Sebulba learner's do; only the number
-  of updates is tied to the counted steps.)
+  ratio for the env steps counted: it waits for the chunk instead.
+- **Batches hold counted steps only.** The prefetcher samples each batch from the queue's
+  per-stream counts when the counters last took a chunk (:class:`~hanoiworld_jax.replay.
+  Prefetcher`'s ``visible``), never from the part of the chunk in flight that the collector
+  thread has written so far: what that part is depends on thread timing, so batches drawn
+  from it made two runs of the same seed differ from the tenth update on. With the snapshot
+  the batches, and so the run, are the same every time (tests/test_overlap.py).
 - **The collector is never more than one chunk ahead of the serial loop.** A chunk starts
   only once the learner has reached the target of the steps counted before the last chunk, so
   the update/env-step relation is the serial loop's shifted by one chunk, and the number of
@@ -177,6 +181,8 @@ class OverlapLoop:
         """The chunk in flight: (its policy, its policy calls, its params version)."""
         self.stored = len(run.queue)
         """The queue's length when the counters last took a chunk (what the learner may use)."""
+        self.counted = run.queue.counts()
+        """The queue's per-stream counts then: the snapshot the batches are sampled from."""
         # On resume, the target before the last chunk (the serial loop, and this one, save
         # with the learner at least there), so the first chunk starts at once.
         last_chunk = run.sched.collect_chunk * run.sched.num_envs
@@ -206,7 +212,7 @@ class OverlapLoop:
                 self.start_chunk()
             if counters.updates < self.target():
                 if self.prefetch is None:  # only once the queue holds a sequence
-                    self.prefetch = open_prefetcher(run)
+                    self.prefetch = open_prefetcher(run, visible=lambda: self.counted)
                 train_update(
                     run,
                     self.prefetch,
@@ -240,6 +246,7 @@ class OverlapLoop:
         gate = self.target()  # before the counters take the chunk: the next one waits for it
         record_chunk(run, spec, calls, result, seconds)
         self.stored = len(run.queue)  # no chunk in flight: every stored step is counted
+        self.counted = run.queue.counts()
         run.chunk_in_flight = False
         self.gate = gate
         run.timings["learner_wait"] += waited
