@@ -10,7 +10,8 @@ finished when its ``eval/summary.json`` exists: :func:`hanoiworld_jax.grid.is_do
 Kept per run (whatever of it exists): ``config.json``, ``meta.json``, ``timings.json``,
 ``report.md``; ``eval/`` and ``eval_selected/`` (``episodes.jsonl``, ``summary.json``,
 ``summary.md``); ``curve/update_*/`` (the same three); ``metrics.jsonl`` with its ``train``
-records thinned to one in ``train_every`` (the evaluation, episode and action records whole).
+records thinned to one in ``train_every`` (the evaluation, episode and action records whole);
+``reward_calibration.json``, the summary of the run's ``reward_calibration.npz``.
 Archiving is idempotent: a run already archived is copied again (its records only grow).
 """
 
@@ -20,12 +21,17 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
+
 RUN_FILES = ("config.json", "meta.json", "timings.json", "report.md")
 """Top-level records of a run that the archive keeps."""
 EVAL_DIRS = ("eval", "eval_selected")
 """Evaluation folders of a run (the final and the selected checkpoint's)."""
 EVAL_FILES = ("episodes.jsonl", "summary.json", "summary.md")
 """Files kept from each evaluation folder (no video)."""
+CALIBRATION_SUMMARY = "reward_calibration.json"
+"""The reward head's calibration summary the archive writes from a run's
+``reward_calibration.npz`` (:func:`hanoiworld_jax.training.curves.calibration_summary`)."""
 
 
 def _copy_if_exists(src: Path, dst: Path) -> None:
@@ -73,6 +79,18 @@ def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
                 _copy_if_exists(point / name, dest / "curve" / point.name / name)
     if (run_dir / "metrics.jsonl").is_file():
         thin_metrics(run_dir / "metrics.jsonl", dest / "metrics.jsonl", train_every)
+    calibration = run_dir / "reward_calibration.npz"
+    if calibration.is_file():
+        # The replayed steps themselves stay behind (tens of kB a run); their summary is what
+        # the grid's diagnostics table reads.
+        from hanoiworld_jax.training.curves import calibration_summary
+
+        with np.load(calibration) as data:
+            summary = calibration_summary(dict(data))
+        dest.mkdir(parents=True, exist_ok=True)
+        (dest / CALIBRATION_SUMMARY).write_text(json.dumps(summary, indent=1))
+    else:  # an archive of an archive
+        _copy_if_exists(run_dir / CALIBRATION_SUMMARY, dest / CALIBRATION_SUMMARY)
     return dest
 
 

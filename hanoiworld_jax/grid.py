@@ -807,6 +807,123 @@ def steps_to_bar_table(budget: Budget, out: Path, agents: Sequence[str] = AGENTS
     return "\n".join(rows)
 
 
+ONE_ACTION = 0.95
+"""Share of the greedy steps above which the diagnostics call a policy "always <action>"."""
+UNIFORM_MARGIN = 0.01
+"""An actor whose entropy ends within this of ln |A| (the uniform policy's) has not moved."""
+
+
+def action_mix(fractions: dict[str, float] | None) -> str:
+    """A greedy evaluation's actions in words: ``always SLOWER`` when one action takes at least
+    :data:`ONE_ACTION` of the steps, else each action of at least 5 % by share
+    (``SLOWER 63 %, LANE_RIGHT 34 %``); ``–`` without a record (continuous actions)."""
+    if not fractions:
+        return "–"
+    ranked = sorted(fractions.items(), key=lambda item: -item[1])
+    name, top = ranked[0]
+    if top >= ONE_ACTION:
+        return f"always {name}"
+    return ", ".join(f"{n} {100 * share:.0f} %" for n, share in ranked if share >= 0.05)
+
+
+def run_diagnostics(run_dir: Path) -> dict[str, Any] | None:
+    """What a finished run learned, from its records: the actor's entropy at its last train
+    record (``actor/entropy``, or PPO's ``ppo/entropy``) and the number of discrete actions
+    (ln of it is the uniform policy's entropy), the final and selected greedy evaluations'
+    action fractions (``eval*/summary.json``) and the reward head's calibration on the newest
+    replayed steps (``reward_calibration.json``, which :mod:`hanoiworld_jax.archive` writes,
+    else ``reward_calibration.npz``; :func:`hanoiworld_jax.training.curves.calibration_summary`).
+    None for a run without a final evaluation."""
+    run_dir = Path(run_dir)
+    try:
+        final = json.loads((run_dir / "eval" / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    entropy = None
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.exists():
+        for record in _read_jsonl(metrics):
+            if record.get("kind") == "train":
+                value = record.get("actor/entropy", record.get("ppo/entropy"))
+                entropy = value if value is not None else entropy
+    fractions = final.get("action_fractions")
+    out: dict[str, Any] = {
+        "entropy": entropy,
+        "actions": len(fractions) if fractions else None,
+        "final": fractions,
+        "selected": None,
+        "selected_update": None,
+        "calibration": None,
+    }
+    try:
+        selected = json.loads((run_dir / "eval_selected" / "summary.json").read_text())
+        out["selected"] = selected.get("action_fractions")
+        out["selected_update"] = selected.get("selected_update")
+    except (OSError, ValueError):
+        pass
+    if (run_dir / "reward_calibration.json").exists():
+        out["calibration"] = json.loads((run_dir / "reward_calibration.json").read_text())
+    elif (run_dir / "reward_calibration.npz").exists():
+        from hanoiworld_jax.training.curves import calibration_summary
+
+        with np.load(run_dir / "reward_calibration.npz") as data:
+            out["calibration"] = calibration_summary(dict(data))
+    return out
+
+
+def diagnostics_table(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -> str:
+    """Markdown: for every finished run, the checks to make before believing its row (a table
+    whose actor did not move measures nothing): the actor's entropy at the end against the
+    uniform policy's ln |A| (flagged "uniform" within :data:`UNIFORM_MARGIN`), the final and
+    selected greedy evaluations' actions (:func:`action_mix`), and the reward head's correlation
+    with the observed reward and its mean prediction at terminal (crash) steps against the
+    observed reward there."""
+    rows = [
+        "**What each run learned** (before believing a row: the actor's entropy at the end of "
+        "training against the uniform policy's ln |A|; the greedy final and selected evaluations' "
+        'actions, "always X" at ≥ 95 % of the steps; the reward head on the newest replayed '
+        "steps: correlation with the observed reward, and at terminal steps its mean prediction "
+        "→ the observed mean)",
+        "",
+        "| agent | task | seed | entropy (ln \\|A\\|) | final: actions | selected (update): "
+        "actions | reward head: corr.; at terminals predicted → observed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    found = False
+    for agent in agents:
+        for task in budget.tasks:
+            for seed in budget.seeds:
+                diag = run_diagnostics(RunSpec(agent, task, seed).run_dir(out))
+                if diag is None:
+                    continue
+                found = True
+                entropy, n = diag["entropy"], diag["actions"]
+                if entropy is None:
+                    ent = "–"
+                elif n:
+                    uniform = float(np.log(n))
+                    flag = " **uniform**" if entropy >= uniform - UNIFORM_MARGIN else ""
+                    ent = f"{entropy:.2f} ({uniform:.2f}){flag}"
+                else:
+                    ent = f"{entropy:.2f}"
+                if diag["selected"] is None:
+                    sel = "–"
+                else:
+                    sel = f"({diag['selected_update']}) {action_mix(diag['selected'])}"
+                cal = diag["calibration"]
+                if cal is None:
+                    head = "–"
+                else:
+                    head = f"{cal['corr']:.2f}"
+                    if cal.get("terminal_steps"):
+                        head += f"; {cal['pred_at_terminal']:+.2f} → {cal['obs_at_terminal']:+.2f}"
+                rows.append(
+                    f"| {agent} | {task} | {seed} | {ent} | {action_mix(diag['final'])} | {sel} "
+                    f"| {head} |"
+                )
+    return "\n".join(rows) if found else ""
+
+
 def write_report(
     budget_name: str,
     out: Path,
@@ -863,6 +980,8 @@ def write_report(
         + ".",
         "",
         steps_to_bar_table(budget, out, agents),
+        "",
+        diagnostics_table(budget, out, agents),
         "",
         "Learning curves: `learning_curves.png` (training episodes)"
         + (

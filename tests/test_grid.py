@@ -310,3 +310,55 @@ def test_paper_grid_script__report_only_on_a_subset_with_an_archive(tmp_path, mo
         script.main(["--budget", "test", "--out", str(out), "--archive", str(out)])
     with pytest.raises(SystemExit):
         script.main(["--budget", "test", "--out", str(out), "--tasks", "roundabout-fast"])
+
+
+def test_diagnostics_table__entropy_actions_and_reward_head_of_each_run_also_from_the_archive(
+    tmp_path,
+):
+    from hanoiworld_jax import archive
+
+    budget = dataclasses.replace(BUDGET, tasks=("highway-fast",), seeds=(0, 1))
+    names = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+
+    def finished(seed, entropy, final, selected=None):
+        run_dir = grid.RunSpec("hanoiworld", "highway-fast", seed).run_dir(tmp_path / "grid")
+        (run_dir / "eval").mkdir(parents=True)
+        train = [{"kind": "train", "step": s, "actor/entropy": e} for s, e in ((1, 1.6), entropy)]
+        (run_dir / "metrics.jsonl").write_text("\n".join(map(json.dumps, train)) + "\n")
+        summary = {"action_fractions": dict(zip(names, final, strict=True))}
+        (run_dir / "eval" / "summary.json").write_text(json.dumps(summary))
+        if selected is not None:
+            (run_dir / "eval_selected").mkdir()
+            summary = {"action_fractions": dict(zip(names, selected, strict=True)),
+                       "selected_update": 250}  # fmt: skip
+            (run_dir / "eval_selected" / "summary.json").write_text(json.dumps(summary))
+        return run_dir
+
+    # Seed 0: an actor that learned a mix; its reward head sees the crash (the last step).
+    run0 = finished(0, (875, 0.62), (0.0, 0.0, 0.34, 0.03, 0.63), (0, 0, 0, 0, 1.0))
+    observed = np.array([1.0, 0.5, 0.8, -5.0], np.float32)
+    np.savez(
+        run0 / "reward_calibration.npz", predicted=np.array([0.2, 0.9, 0.4, -2.0], np.float32),
+        observed=observed, cont=np.array([1.0, 1.0, 1.0, 0.1], np.float32),
+        is_terminal=np.array([False, False, False, True]),
+    )  # fmt: skip
+    # Seed 1: an actor that never left the uniform policy (ln 5 = 1.609), greedy always IDLE.
+    finished(1, (875, 1.605), (0.0, 0.97, 0.03, 0.0, 0.0))
+    table = grid.diagnostics_table(budget, tmp_path / "grid", ["hanoiworld", "dreamerv3"])
+    assert "| hanoiworld | highway-fast | 0 | 0.62 (1.61) | SLOWER 63 %, LANE_RIGHT 34 % | " \
+        "(250) always SLOWER | 0.95; -2.00 → -5.00 |" in table  # fmt: skip
+    assert "| hanoiworld | highway-fast | 1 | 1.60 (1.61) **uniform** | always IDLE | – | – |" in (
+        table
+    )
+    assert "dreamerv3" not in table  # no finished run, no row
+    assert grid.action_mix(None) == "–"
+    assert grid.diagnostics_table(budget, tmp_path / "empty") == ""
+
+    # The archive keeps the calibration's summary (not the replayed steps): the same table.
+    archive.archive_grid(tmp_path / "grid", tmp_path / "archive")
+    kept = grid.RunSpec("hanoiworld", "highway-fast", 0).run_dir(tmp_path / "archive")
+    assert (kept / archive.CALIBRATION_SUMMARY).exists()
+    assert not (kept / "reward_calibration.npz").exists()
+    assert grid.diagnostics_table(budget, tmp_path / "archive", ["hanoiworld"]) == table
+    archive.archive_grid(tmp_path / "archive", tmp_path / "archive2")  # an archive's archive
+    assert grid.diagnostics_table(budget, tmp_path / "archive2", ["hanoiworld"]) == table
