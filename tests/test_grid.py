@@ -286,6 +286,35 @@ def test_archive__holds_what_the_tables_need_and_no_weights(tmp_path):
         archive.archive_grid(tmp_path / "nothing", dest)
 
 
+def test_archive__committed_under_docs_is_not_git_ignored(tmp_path):
+    """An archive is meant to be committed (docs/<name>/, runs/ inside it). A repository-wide
+    `runs/` ignore pattern once dropped every archive's runs/ folder without a word, so only
+    the report reached git and no later grid could continue from it."""
+    import shutil
+    import subprocess
+
+    from hanoiworld_jax import archive
+
+    root = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("needs the project's git checkout (its .gitignore)")
+    out, dest = tmp_path / "grid", tmp_path / "archive"
+    grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    archive.archive_grid(out, dest)
+    # The names the archive would have in docs/ (check-ignore needs no file there).
+    files = [f"docs/grid_x/{p.relative_to(dest)}" for p in dest.rglob("*") if p.is_file()]
+    assert any("/runs/" in f for f in files)
+    ignored = subprocess.run(
+        ["git", "check-ignore", "--no-index", *files], cwd=root, capture_output=True, text=True
+    ).stdout
+    assert ignored == "", f"git would not commit: {ignored}"
+    # ...while a grid's own output at the root stays out of git.
+    top = "runs/grid_quick/runs/hanoiworld_highway-fast_seed0/metrics.jsonl"
+    assert (
+        subprocess.run(["git", "check-ignore", "-q", "--no-index", top], cwd=root).returncode == 0
+    )
+
+
 def test_paper_grid_script__report_only_on_a_subset_with_an_archive(tmp_path, monkeypatch):
     import importlib.util
 
