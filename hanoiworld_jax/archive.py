@@ -11,7 +11,10 @@ Kept per run (whatever of it exists): ``config.json``, ``meta.json``, ``timings.
 ``report.md``; ``eval/`` and ``eval_selected/`` (``episodes.jsonl``, ``summary.json``,
 ``summary.md``); ``curve/update_*/`` (the same three); ``metrics.jsonl`` with its ``train``
 records thinned to one in ``train_every`` (the evaluation, episode and action records whole);
-``reward_calibration.json``, the summary of the run's ``reward_calibration.npz``.
+``reward_calibration.json``, the summary of the run's ``reward_calibration.npz``;
+``selected.json`` where the run has a selected checkpoint (its update: without it a run whose
+selected checkpoint is the final one, so with no ``eval_selected/``, would drop out of the
+selected rows).
 Archiving is idempotent: a run already archived is copied again (its records only grow).
 """
 
@@ -66,6 +69,10 @@ def thin_metrics(src: Path, dst: Path, train_every: int) -> None:
 
 def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
     """Copies one run's records (module docstring) to ``dest`` (its run directory there)."""
+    # Imported here: the training package loads jax, which a report rebuilt from an archive
+    # does not need.
+    from hanoiworld_jax.training.selection import SELECTED_RECORD, has_selected, selected_update
+
     run_dir, dest = Path(run_dir), Path(dest)
     for name in RUN_FILES:
         _copy_if_exists(run_dir / name, dest / name)
@@ -77,6 +84,10 @@ def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
         for point in sorted(p for p in curve.iterdir() if p.is_dir()):
             for name in EVAL_FILES:
                 _copy_if_exists(point / name, dest / "curve" / point.name / name)
+    if has_selected(run_dir):
+        dest.mkdir(parents=True, exist_ok=True)
+        record = {"update": selected_update(run_dir)}
+        (dest / SELECTED_RECORD).write_text(json.dumps(record) + "\n")
     if (run_dir / "metrics.jsonl").is_file():
         thin_metrics(run_dir / "metrics.jsonl", dest / "metrics.jsonl", train_every)
     calibration = run_dir / "reward_calibration.npz"

@@ -528,8 +528,9 @@ SELECTED = " (selected)"
 def _episodes_file(run_dir: Path, selected: bool) -> Path | None:
     """A finished run's final evaluation records, or its selected checkpoint's: those of
     ``eval_selected/``, or of ``eval/`` when the selected checkpoint is the final one (the
-    run then has ``selected/`` and no ``eval_selected/``); None when there are none."""
-    from hanoiworld_jax.training.selection import SELECTED_DIR, SELECTED_EVAL_DIR
+    run then has ``selected/``, or its archive ``selected.json``, and no ``eval_selected/``);
+    None when there are none."""
+    from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR, has_selected
 
     final = run_dir / "eval" / "episodes.jsonl"
     if not final.exists():
@@ -539,7 +540,7 @@ def _episodes_file(run_dir: Path, selected: bool) -> Path | None:
     chosen = run_dir / SELECTED_EVAL_DIR / "episodes.jsonl"
     if chosen.exists():
         return chosen
-    return final if (run_dir / SELECTED_DIR).is_dir() else None
+    return final if has_selected(run_dir) else None
 
 
 def collect_results(budget: Budget, out: Path, agents: Sequence[str] = AGENTS) -> dict[str, Any]:
@@ -830,7 +831,8 @@ def run_diagnostics(run_dir: Path) -> dict[str, Any] | None:
     """What a finished run learned, from its records: the actor's entropy at its last train
     record (``actor/entropy``, or PPO's ``ppo/entropy``) and the number of discrete actions
     (ln of it is the uniform policy's entropy), the final and selected greedy evaluations'
-    action fractions (``eval*/summary.json``) and the reward head's calibration on the newest
+    action fractions (``eval*/summary.json``; ``selected`` is ``"final"`` where the selected
+    checkpoint is the final one) and the reward head's calibration on the newest
     replayed steps (``reward_calibration.json``, which :mod:`hanoiworld_jax.archive` writes,
     else ``reward_calibration.npz``; :func:`hanoiworld_jax.training.curves.calibration_summary`).
     None for a run without a final evaluation."""
@@ -860,7 +862,11 @@ def run_diagnostics(run_dir: Path) -> dict[str, Any] | None:
         out["selected"] = selected.get("action_fractions")
         out["selected_update"] = selected.get("selected_update")
     except (OSError, ValueError):
-        pass
+        from hanoiworld_jax.training.selection import has_selected, selected_update
+
+        if has_selected(run_dir):  # the selected checkpoint is the final one
+            out["selected"] = "final"
+            out["selected_update"] = selected_update(run_dir)
     if (run_dir / "reward_calibration.json").exists():
         out["calibration"] = json.loads((run_dir / "reward_calibration.json").read_text())
     elif (run_dir / "reward_calibration.npz").exists():
@@ -908,6 +914,9 @@ def diagnostics_table(budget: Budget, out: Path, agents: Sequence[str] = AGENTS)
                     ent = f"{entropy:.2f}"
                 if diag["selected"] is None:
                     sel = "–"
+                elif diag["selected"] == "final":
+                    update = diag["selected_update"]
+                    sel = "the final" if update is None else f"({update}) the final"
                 else:
                     sel = f"({diag['selected_update']}) {action_mix(diag['selected'])}"
                 cal = diag["calibration"]

@@ -286,6 +286,42 @@ def test_archive__holds_what_the_tables_need_and_no_weights(tmp_path):
         archive.archive_grid(tmp_path / "nothing", dest)
 
 
+def test_archive__keeps_the_selected_rows_of_runs_whose_selected_checkpoint_is_the_final(tmp_path):
+    """The archive keeps no weights, so no ``selected/``. A run whose selected checkpoint is its
+    final one has no ``eval_selected/`` either; before ``selected.json`` such runs dropped out of
+    the archive's selected rows (a committed table pooled 1 seed of 3 without a word)."""
+    from hanoiworld_jax import archive
+    from hanoiworld_jax.training.selection import CurveSelection
+
+    out, dest = tmp_path / "grid", tmp_path / "archive"
+    grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    runs = [grid.RunSpec("hanoiworld", "highway-fast", seed).run_dir(out) for seed in (0, 1)]
+    # Seed 0: a real selected checkpoint (update 875), the final one: no eval_selected/.
+    selection = CurveSelection(runs[0])
+    selection.offer({"w": np.zeros(3)}, {"updates": 875, "collision_rate": 0.0, "reward": 1.0})
+    selection.close()
+    # Seed 1: an earlier selected checkpoint with its own evaluation.
+    (runs[1] / "selected").mkdir()
+    (runs[1] / "eval_selected").mkdir()
+    episode = {"crashed": True, "reward_paper": 1.0, "mean_speed": 20.0, "success": False}
+    (runs[1] / "eval_selected" / "episodes.jsonl").write_text(json.dumps(episode) + "\n")
+    summary = {"action_fractions": {"IDLE": 1.0}, "selected_update": 250}
+    (runs[1] / "eval_selected" / "summary.json").write_text(json.dumps(summary))
+    archive.archive_grid(out, dest)
+    assert json.loads((dest / "runs" / runs[0].name / "selected.json").read_text()) == {
+        "update": 875
+    }
+    before, after = grid.collect_results(BUDGET, out), grid.collect_results(BUDGET, dest)
+    assert after["hanoiworld (selected)"]["highway-fast"]["seeds"] == [0, 1]
+    assert after == before
+    assert not (dest / "runs" / runs[0].name / "selected").exists()  # no weights
+    # An archive of the archive keeps the note too.
+    archive.archive_grid(dest, tmp_path / "again")
+    assert grid.collect_results(BUDGET, tmp_path / "again") == before
+    table = grid.diagnostics_table(BUDGET, dest)
+    assert "(875) the final" in table and "(250) always IDLE" in table
+
+
 def test_archive__committed_under_docs_is_not_git_ignored(tmp_path):
     """An archive is meant to be committed (docs/<name>/, runs/ inside it). A repository-wide
     `runs/` ignore pattern once dropped every archive's runs/ folder without a word, so only

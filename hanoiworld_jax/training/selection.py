@@ -17,6 +17,7 @@ comparing against it.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from pathlib import Path
@@ -28,6 +29,38 @@ SELECTED_DIR = "selected"
 """Run-directory folder of the selected checkpoint: ``selected/<update>/``."""
 SELECTED_EVAL_DIR = "eval_selected"
 """Run-directory folder of the selected checkpoint's final evaluation (``eval/``'s seeds)."""
+SELECTED_RECORD = "selected.json"
+"""An archived run's note that it had a selected checkpoint (``{"update": N}``, N None where
+unreadable): the archive keeps no weights, so no ``selected/``, and without the note a run whose
+selected checkpoint is the final one (it has no ``eval_selected/``) would drop out of the
+selected rows (:mod:`hanoiworld_jax.archive`)."""
+
+
+def has_selected(run_dir: str | Path) -> bool:
+    """Whether a run (``selected/``) or its archive (:data:`SELECTED_RECORD`) has a selected
+    checkpoint; without ``eval_selected/`` it is then the final one."""
+    run_dir = Path(run_dir)
+    return (run_dir / SELECTED_DIR).is_dir() or (run_dir / SELECTED_RECORD).is_file()
+
+
+def selected_update(run_dir: str | Path) -> int | None:
+    """The update of a run's selected checkpoint, from its archive's :data:`SELECTED_RECORD`
+    or its ``selected/`` checkpoint's record; None where there is none or it is unreadable."""
+    run_dir = Path(run_dir)
+    record = run_dir / SELECTED_RECORD
+    if record.is_file():
+        try:
+            update = json.loads(record.read_text()).get("update")
+        except (OSError, ValueError, AttributeError):
+            return None
+        return None if update is None else int(update)
+    if not (run_dir / SELECTED_DIR).is_dir():
+        return None
+    selection = CurveSelection(run_dir, read_only=True)
+    try:
+        return selection.update
+    finally:
+        selection.close()
 
 
 def curve_rank(point: dict[str, Any]) -> tuple[float, float]:
