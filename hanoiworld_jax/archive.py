@@ -69,8 +69,8 @@ def thin_metrics(src: Path, dst: Path, train_every: int) -> None:
 
 def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
     """Copies one run's records (module docstring) to ``dest`` (its run directory there)."""
-    # Imported here: the training package loads jax, which a report rebuilt from an archive
-    # does not need.
+    # Imported here, not at the top: importing hanoiworld_jax.training loads jax (seconds),
+    # and importing this module should stay cheap.
     from hanoiworld_jax.training.selection import SELECTED_RECORD, has_selected, selected_update
 
     run_dir, dest = Path(run_dir), Path(dest)
