@@ -130,9 +130,12 @@ SUMMARY_ROWS = (
 """probe.md's rows: where in probe.json, and the row's name."""
 
 
-def probe_markdown(probe: Mapping) -> str:
+def probe_markdown(
+    probe: Mapping, rows: tuple[tuple[tuple[str, ...], str], ...] = SUMMARY_ROWS
+) -> str:
     """probe.md: probe.json's held-out scores as one table, the linear (ridge) and the MLP probe
-    side by side per label (the MLP columns read "-" where it was not run)."""
+    side by side per label (the MLP columns read "-" where it was not run). ``rows``: (where in
+    ``probe``, row name) pairs, :data:`SUMMARY_ROWS` by default."""
     if "skipped" in probe:
         return f"# Probe\n\nSkipped: {probe['skipped']}\n"
     lines = [
@@ -147,7 +150,7 @@ def probe_markdown(probe: Mapping) -> str:
         "| leader distance R^2 MLP | lane accuracy linear | lane accuracy MLP |",
         "|---|---|---|---|---|---|---|",
     ]
-    for path, name in SUMMARY_ROWS:
+    for path, name in rows:
         entry = probe
         for key in path:
             entry = entry[key]

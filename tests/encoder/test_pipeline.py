@@ -196,12 +196,17 @@ def test_pretrain_encoder__both_stage_losses_fall(run):
     assert np.mean(head[-3:]) < 0.95 * np.mean(head[:3])
 
 
-def test_head_vs_random_head_script__reproduces_the_runs_trained_head(run):
-    cfg, _ = run
-    path = Path(__file__).resolve().parents[2] / "experiments" / "head_vs_random_head.py"
-    spec = importlib.util.spec_from_file_location("head_vs_random_head", path)
+def _load_script(name: str):
+    path = Path(__file__).resolve().parents[2] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
+    return script
+
+
+def test_head_vs_random_head_script__reproduces_the_runs_trained_head(run):
+    cfg, _ = run
+    script = _load_script("head_vs_random_head")
     result = script.compare(cfg.out_dir, random_heads=2)
     probe = json.loads((cfg.out_dir / "probe.json").read_text())
     # The head stage re-run with the run's seed, batches and keys is the run's head: same probe.
@@ -209,6 +214,31 @@ def test_head_vs_random_head_script__reproduces_the_runs_trained_head(run):
         assert result["trained_head"][key] == pytest.approx(probe["trained"][key], abs=1e-9)
     assert len(result["random_heads"]["leader_distance_r2_per_seed"]) == 2
     assert result["head"]["residual"] is False
+
+
+def test_probe_bundles_script__scores_the_ablation_bundles_as_the_runs_probe_did(run, tmp_path):
+    cfg, bundle = run
+    script = _load_script("probe_bundles")
+    # The trained bundle once more under another name: an extra bundle row.
+    result = script.probe_bundles(cfg.out_dir, [("again", bundle)], mlp=False)
+    assert result["rows"] == ["trained", "random", "random_head", "again"]
+    probe = json.loads((cfg.out_dir / "probe.json").read_text())
+    # The bundles standardise their embedding and the ridge probe standardises its features,
+    # so the bundles score as the run's probe scored the raw embeddings: the trained encoder,
+    # and the random bundle, which is the probe's random encoder 0.
+    for key in ("speed_r2", "leader_distance_r2", "lane_accuracy"):
+        assert result["trained"][key] == pytest.approx(probe["trained"][key], abs=1e-6)
+        assert result["again"][key] == result["trained"][key]
+        assert result["random"][key] == pytest.approx(probe["random_seeds"][0][key], abs=1e-6)
+        assert result["constant"][key] == pytest.approx(probe["constant"][key])
+    text = script.markdown(result)
+    assert "| random_head |" in text and "| constant floor |" in text
+    with pytest.raises(SystemExit, match="row names must differ"):
+        script.probe_bundles(cfg.out_dir, [("random", bundle)], mlp=False)
+    with pytest.raises(SystemExit, match="no bundle.json"):
+        script.probe_bundles(cfg.out_dir, [("missing", tmp_path)], mlp=False)
+    with pytest.raises(SystemExit, match="has no config.json"):
+        script.probe_bundles(tmp_path)
 
 
 def test_pretrain_encoder__resume_skips_finished_stages(run):
