@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hanoiworld_jax.logging import cpu_info
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 TIMING_FIELDS = (
@@ -372,16 +374,6 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
-def _cpu_model() -> str | None:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
-
-
 @functools.lru_cache(maxsize=1)
 def _static_env() -> dict[str, Any]:
     devices = jax.devices()
@@ -398,7 +390,7 @@ def _static_env() -> dict[str, Any]:
         "device_count": len(devices),
         "cpu_count": os.cpu_count(),
         "affinity_cores": affinity,
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_info()["model"],
         "hostname": platform.node(),
         "python": sys.version.split()[0],
         "git_commit": commit,

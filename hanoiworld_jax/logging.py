@@ -114,6 +114,27 @@ def git_commit(cwd: str | Path | None = None) -> str | None:
     return None
 
 
+CPU_FEATURES = ("avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile")
+"""The instruction-set flags recorded with a run: XLA compiles for the host's, so two machines
+with different ones round differently, and an RL run diverges from the first differing bit."""
+
+
+def cpu_info() -> dict[str, Any]:
+    """``{"model": the CPU's model name or None, "features": the flags of CPU_FEATURES it has}``
+    (read from /proc/cpuinfo; elsewhere the model from ``platform`` and no flags)."""
+    model, flags = None, set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model is None:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        model = platform.processor() or None
+    return {"model": model, "features": [f for f in CPU_FEATURES if f in flags]}
+
+
 def run_meta() -> dict[str, Any]:
     """Versions, git commit and device of this process, for ``meta.json``."""
     import jax
@@ -142,6 +163,8 @@ def run_meta() -> dict[str, Any]:
         "devices": [str(d) for d in devices],
         "device_kind": devices[0].device_kind if devices else None,
         "cpu_count": os.cpu_count(),
+        # Runs reproduce bit for bit on one machine, not across CPUs (CPU_FEATURES says why).
+        "cpu": cpu_info(),
         "platform": platform.platform(),
         "argv": sys.argv,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -19,6 +19,7 @@ holds it only to draw indices and copy the window out with one fancy-indexing ga
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import queue as queue_lib
@@ -155,6 +156,10 @@ class TransitionQueue:
         # [count - stored, count) at ring positions index % stream_capacity.
         self._count = np.zeros(self.num_streams, np.int64)
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self.batches_used = 0
+        """Batches a :class:`Prefetcher` has handed out from this queue, over all of them (saved
+        with the queue): the number of the next prefetched batch, whose draws are
+        :meth:`batch_rng` of it."""
         self._lock = threading.Lock()
         self.saved_with: dict[str, int] | None = None
         """The ``checkpoint`` counters of the file :meth:`load` read (None: untagged, new)."""
@@ -299,6 +304,7 @@ class TransitionQueue:
         length: int,
         terminal_fraction: float = 0.0,
         visible: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
     ) -> Batch:
         """Samples windows of consecutive steps, uniformly over all valid windows.
 
@@ -322,6 +328,8 @@ class TransitionQueue:
                 the same batches however far the collector has got (while the ring has not
                 evicted since the snapshot: eviction is by the steps added now). None: every
                 stored step.
+            rng: the generator of this batch's draws (a :class:`Prefetcher` passes
+                :meth:`batch_rng` of the batch's number); None: the queue's own stream.
 
         Returns:
             One ``[B, T, ...]`` array per key (``frame: [B, T, 64, 64, 3] uint8``,
@@ -337,6 +345,7 @@ class TransitionQueue:
                 f"length {length} exceeds the per-stream capacity {self.stream_capacity} "
                 f"(capacity {self.capacity} / {self.num_streams} streams); raise capacity."
             )
+        rng = self._rng if rng is None else rng
         with self._lock:
             # Stream s's samplable steps: logical indices [oldest, end), oldest by eviction now.
             oldest = self._count - np.minimum(self._count, self.stream_capacity)
@@ -351,12 +360,12 @@ class TransitionQueue:
                 )
             n_terminal = int(round(terminal_fraction * batch_size))
             stream_t, start_t = (
-                self._terminal_windows(n_terminal, length, oldest, end)
+                self._terminal_windows(n_terminal, length, oldest, end, rng)
                 if n_terminal
                 else (np.zeros(0, np.int64), np.zeros(0, np.int64))
             )
             # One uniform draw over the concatenation of every stream's windows.
-            flat = self._rng.integers(0, total, size=batch_size - len(stream_t))
+            flat = rng.integers(0, total, size=batch_size - len(stream_t))
             ends = np.cumsum(windows)
             stream = np.searchsorted(ends, flat, side="right")
             offset = flat - (ends - windows)[stream]
@@ -366,6 +375,12 @@ class TransitionQueue:
             positions = (start[:, None] + np.arange(length)) % self.stream_capacity
             rows = stream[:, None]
             return {key: array[rows, positions] for key, array in self._data.items()}
+
+    def batch_rng(self, number: int) -> np.random.Generator:
+        """The generator of prefetched batch ``number``: a function of the queue's seed and the
+        number alone, so a batch does not depend on how many batches a prefetch thread drew
+        ahead and dropped when its prefetcher closed (that count depends on thread timing)."""
+        return np.random.Generator(np.random.PCG64(np.random.SeedSequence((self.seed, number))))
 
     def _visible_end(self, visible: np.ndarray) -> np.ndarray:
         """``visible`` checked against the steps added: ``[num_streams]`` int64. Lock held."""
@@ -383,7 +398,7 @@ class TransitionQueue:
         return visible.astype(np.int64)
 
     def _terminal_windows(
-        self, n: int, length: int, oldest: np.ndarray, end: np.ndarray
+        self, n: int, length: int, oldest: np.ndarray, end: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray]:
         """``n`` windows holding a terminal step among each stream's logical steps
         ``[oldest, end)``: (stream [n], logical start index [n]); empty arrays when no stream
@@ -396,11 +411,11 @@ class TransitionQueue:
         rows, step = rows[keep], step[keep]
         if len(rows) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        pick = self._rng.integers(0, len(rows), size=n)
+        pick = rng.integers(0, len(rows), size=n)
         rows, step = rows[pick], step[pick]
         low = np.maximum(oldest[rows], step - length + 1)
         high = np.minimum(step, end[rows] - length)  # inclusive: window inside [oldest, end)
-        start = low + (self._rng.random(n) * (high - low + 1)).astype(np.int64)
+        start = low + (rng.random(n) * (high - low + 1)).astype(np.int64)
         return rows.astype(np.int64), start
 
     # ---------------------------------------------------------------------------- save/load
@@ -437,6 +452,7 @@ class TransitionQueue:
                 "seed": self.seed,
                 "spec": {k: [list(s), d.str] for k, (s, d) in self.spec.items()},
                 "rng_state": self._rng.bit_generator.state,
+                "batches_used": int(self.batches_used),
                 "checkpoint": {k: int(v) for k, v in checkpoint.items()} if checkpoint else None,
             }
             arrays = {f"data/{k}": v[:, :filled] for k, v in self._data.items()}
@@ -496,6 +512,7 @@ class TransitionQueue:
                 array[:, : saved.shape[1]] = saved
             out._count[:] = members["count"]
             out._rng.bit_generator.state = meta["rng_state"]
+            out.batches_used = int(meta.get("batches_used", 0))  # files before it: 0
         except (KeyError, TypeError, ValueError, IndexError) as err:
             raise ReplayFileError(f"{path} is inconsistent ({type(err).__name__}: {err})") from None
         tag = meta.get("checkpoint")
@@ -530,6 +547,13 @@ class Prefetcher:
             batches every time. Without it, each batch holds whatever the queue held when the
             thread drew it (the serial loop, where nothing writes while it trains).
 
+    Batch i (counted over every prefetcher of the queue: ``queue.batches_used`` when this one
+    opens, plus the batches it has handed out) is drawn with ``queue.batch_rng(i)``. The thread
+    runs up to ``depth + 1`` batches ahead and :meth:`close` drops them; how many it had drawn
+    depends on thread timing, so with draws from one shared stream the batches after a close,
+    and the run, changed with the machine's load. Numbered draws make the batches the same
+    however far the thread had got.
+
     An exception in the thread (for example too few steps to sample) is re-raised by the next
     :meth:`next` call; the thread then stops.
     """
@@ -557,6 +581,7 @@ class Prefetcher:
         self._length = length
         self._transform = transform
         self._terminal_fraction = terminal_fraction
+        self._first = queue.batches_used  # the number of this prefetcher's first batch
         self._ready: queue_lib.Queue = queue_lib.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._failed: BaseException | None = None
@@ -586,12 +611,16 @@ class Prefetcher:
 
     def _run(self) -> None:
         try:
-            while True:
+            for number in itertools.count(self._first):
                 going, visible = self._next_snapshot()
                 if not going:
                     return
                 batch = self._queue.sample(
-                    self._batch_size, self._length, self._terminal_fraction, visible=visible
+                    self._batch_size,
+                    self._length,
+                    self._terminal_fraction,
+                    visible=visible,
+                    rng=self._queue.batch_rng(number),
                 )
                 if self._transform is not None:
                     batch = self._transform(batch)
@@ -616,6 +645,7 @@ class Prefetcher:
         if isinstance(item, _ThreadError):
             self._failed = item.error
             raise item.error
+        self._queue.batches_used += 1
         if self._snapshots is not None:
             self._snapshots.put(np.asarray(self._visible()).copy())  # batch i + depth's
         return item

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import platform
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hanoiworld_jax.logging import (
+    CPU_FEATURES,
     MetricsLogger,
     config_to_dict,
     git_commit,
@@ -37,6 +39,10 @@ def test_run_meta__names_versions_and_device():
     meta = run_meta()
     assert meta["backend"] in ("cpu", "gpu", "tpu")
     assert "jax" in meta["versions"] and "flax" in meta["versions"]
+    assert set(meta["cpu"]) == {"model", "features"}
+    assert set(meta["cpu"]["features"]) <= set(CPU_FEATURES)
+    if Path("/proc/cpuinfo").exists() and platform.machine() == "x86_64":  # as on CI
+        assert meta["cpu"]["model"] and "avx" in meta["cpu"]["features"]
 
 
 def test_config_to_dict__nested_dataclasses_and_paths(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -219,6 +220,46 @@ def test_prefetcher__with_visible_draws_the_same_batches_whatever_a_writer_adds(
     np.testing.assert_array_equal(np.stack(quiet), np.stack(busy))
     assert all((b % 1000 < 20).all() for b in quiet[:8])
     assert any((b % 1000 >= 20).any() for b in quiet[8:])
+
+
+def test_prefetcher__batches_after_a_close_do_not_depend_on_how_far_the_thread_drew_ahead(
+    tmp_path,
+):
+    # The serial loop opens a prefetcher per update phase and closes it with up to depth + 1
+    # batches drawn ahead and dropped; how many depends on thread timing (a busy machine). A
+    # phase that ends before the thread refills must leave the next phase's batches unchanged.
+    def phases(wait_before_close: bool) -> list[np.ndarray]:
+        queue = make_queue(capacity=400, num_streams=2, seed=5)
+        fill(queue, 40)
+        out = []
+
+        def slow(batch):  # a slow draw: closing at once leaves the thread behind
+            time.sleep(0.02)
+            return batch
+
+        for _ in range(3):
+            with Prefetcher(queue, 4, 3, depth=2, transform=slow) as prefetcher:
+                for _ in range(2):
+                    out.append(prefetcher.next()["action"])
+                if wait_before_close:  # the thread refills its buffer and draws one more
+                    deadline = time.monotonic() + 5.0
+                    while prefetcher._ready.qsize() < 2 and time.monotonic() < deadline:
+                        time.sleep(0.01)
+                    time.sleep(0.1)
+        assert queue.batches_used == 6
+        return out
+
+    np.testing.assert_array_equal(np.stack(phases(False)), np.stack(phases(True)))
+    # The count survives a save and load, so a resumed run draws the batches it would have.
+    queue = make_queue(capacity=400, num_streams=2, seed=5)
+    fill(queue, 40)
+    with Prefetcher(queue, 4, 3) as prefetcher:
+        prefetcher.next()
+    queue.save(tmp_path / "q.npz")
+    loaded = TransitionQueue.load(tmp_path / "q.npz")
+    assert loaded.batches_used == 1
+    with Prefetcher(loaded, 4, 3) as a, Prefetcher(queue, 4, 3) as b:
+        np.testing.assert_array_equal(a.next()["action"], b.next()["action"])
 
 
 def test_queue__too_few_steps_raise_clear_errors():

@@ -47,7 +47,7 @@ from hanoiworld_jax.encoder.probe import (
     probe_markdown,
 )
 from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
-from hanoiworld_jax.logging import git_commit
+from hanoiworld_jax.logging import cpu_info, git_commit
 from hanoiworld_jax.vjepa2 import io as vjepa2_io
 
 CURVE_PANELS = (
@@ -121,6 +121,7 @@ def _meta() -> dict[str, Any]:
         "device": str(jax.devices()[0].device_kind),
         "platform": jax.default_backend(),
         "git_commit": git_commit(),
+        "cpu": cpu_info(),  # XLA compiles for the host CPU: bit-reproducible on one kind only
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
