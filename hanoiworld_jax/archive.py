@@ -5,7 +5,7 @@ to the few records its tables and curves are made of. :func:`archive_grid` copie
 records of every finished run into ``dest/runs/<agent>_<task>_seed<s>/`` with the same layout,
 so that ``paper_grid.py --report-only --out DEST`` rebuilds the same tables and curves from
 the archive, and a later grid given ``--out`` on a copy of it skips the archived runs (a run is
-finished when its ``eval/summary.json`` exists: :func:`hanoiworld_jax.grid.is_done`).
+finished when its ``eval/summary.json`` and ``timings.json`` exist, :func:`run_finished`).
 
 Kept per run (whatever of it exists): ``config.json``, ``meta.json``, ``timings.json``,
 ``report.md``; ``eval/`` and ``eval_selected/`` (``episodes.jsonl``, ``summary.json``,
@@ -25,6 +25,18 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+
+FINISHED_FILES = ("eval/summary.json", "timings.json")
+"""What a finished run holds: the final evaluation, and ``timings.json``, which ``train``
+writes after the selected checkpoint's evaluation. A run killed during that evaluation has the
+first only; counted as finished, it was skipped by the grid and archived with its selected
+checkpoint taken for the final one."""
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """Whether the run at ``run_dir`` finished (every one of :data:`FINISHED_FILES`)."""
+    return all((Path(run_dir) / name).exists() for name in FINISHED_FILES)
+
 
 RUN_FILES = ("config.json", "meta.json", "timings.json", "report.md")
 """Top-level records of a run that the archive keeps."""
@@ -107,7 +119,7 @@ def archive_run(run_dir: Path, dest: Path, *, train_every: int = 5) -> Path:
 
 def archive_grid(out: Path, dest: Path, *, train_every: int = 5) -> list[Path]:
     """Archives every finished run of the grid at ``out`` into ``dest``; returns their archive
-    directories. Unfinished runs (no ``eval/summary.json``) are left out.
+    directories. Unfinished runs (not :func:`run_finished`) are left out.
 
     Raises:
         FileNotFoundError: ``out`` holds no ``runs/`` folder (not a grid directory).
@@ -120,7 +132,7 @@ def archive_grid(out: Path, dest: Path, *, train_every: int = 5) -> list[Path]:
         raise ValueError(f"archive destination {dest} is the grid itself: choose another folder")
     archived = []
     for run_dir in sorted(p for p in (out / "runs").iterdir() if p.is_dir()):
-        if (run_dir / "eval" / "summary.json").exists():
+        if run_finished(run_dir):
             archived.append(
                 archive_run(run_dir, dest / "runs" / run_dir.name, train_every=train_every)
             )

@@ -12,8 +12,9 @@ budget, evaluation seeds and protocol for every agent. Then :func:`write_report`
 - ``learning_curves.png``: training-episode return against env steps, one panel per task, one
   line per agent (mean over seeds of binned returns, band = min..max over seeds).
 
-Runs are resumable: a finished run (``eval/summary.json``) is skipped, an interrupted one
-continues from its checkpoint. A failing run is reported and the others go on.
+Runs are resumable: a finished run (``eval/summary.json`` and ``timings.json``:
+:func:`hanoiworld_jax.archive.run_finished`) is skipped, an interrupted one continues from its
+checkpoint. A failing run is reported and the others go on.
 
 Two backends run the same cells with the same records: ``process`` (default) is a spawn process
 pool on this machine, ``jobs`` at a time; ``ray`` makes each run a Ray task on a local or joined
@@ -284,7 +285,9 @@ def train_config(spec: RunSpec, budget: Budget, out: Path, encoder: Path | None 
 
 
 def is_done(spec: RunSpec, out: Path) -> bool:
-    return (spec.run_dir(out) / "eval" / "summary.json").exists()
+    from hanoiworld_jax.archive import run_finished
+
+    return run_finished(spec.run_dir(out))
 
 
 def _run_one(

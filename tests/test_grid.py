@@ -286,6 +286,27 @@ def test_archive__holds_what_the_tables_need_and_no_weights(tmp_path):
         archive.archive_grid(tmp_path / "nothing", dest)
 
 
+def test_run_killed_during_its_selected_evaluation_is_not_finished(tmp_path):
+    """``train`` writes ``eval/`` (the final evaluation), then ``eval_selected/``, then
+    ``timings.json``. A kill between the first and the last once left a run that the grid
+    skipped and the archive kept with no ``eval_selected/``, as if its selected checkpoint
+    were the final one."""
+    from hanoiworld_jax import archive
+
+    out, dest = tmp_path / "grid", tmp_path / "archive"
+    grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    spec = grid.RunSpec("hanoiworld", "highway-fast", 0)
+    (spec.run_dir(out) / "timings.json").unlink()  # killed in its selected evaluation
+    assert not grid.is_done(spec, out)
+    archived = archive.archive_grid(out, dest)
+    assert spec.run_dir(dest) not in archived and not spec.run_dir(dest).exists()
+    again = grid.run_grid(BUDGET, out, jobs=1, run_fn=fake_run, encoder_fn=fake_encoder)
+    assert [(r["agent"], r["task"], r["seed"]) for r in again] == [
+        ("hanoiworld", "highway-fast", 0)
+    ]
+    assert grid.is_done(spec, out)
+
+
 def test_archive__keeps_the_selected_rows_of_runs_whose_selected_checkpoint_is_the_final(tmp_path):
     """The archive keeps no weights, so no ``selected/``. A run whose selected checkpoint is its
     final one has no ``eval_selected/`` either; before ``selected.json`` such runs dropped out of
@@ -392,6 +413,7 @@ def test_diagnostics_table__entropy_actions_and_reward_head_of_each_run_also_fro
         (run_dir / "metrics.jsonl").write_text("\n".join(map(json.dumps, train)) + "\n")
         summary = {"action_fractions": dict(zip(names, final, strict=True))}
         (run_dir / "eval" / "summary.json").write_text(json.dumps(summary))
+        (run_dir / "timings.json").write_text("{}")
         if selected is not None:
             (run_dir / "eval_selected").mkdir()
             summary = {"action_fractions": dict(zip(names, selected, strict=True)),

@@ -31,11 +31,13 @@ BUDGET = grid.Budget(
 
 
 def fake_run(spec, budget, out, encoder):
-    """A finished run (``eval/summary.json``), except vqvae on merge-fast, which fails."""
+    """A finished run (``eval/summary.json``, ``timings.json``), except vqvae on merge-fast,
+    which fails."""
     ok = not (spec.agent == "vqvae" and spec.task == "merge-fast")
     if ok:
         (spec.run_dir(Path(out)) / "eval").mkdir(parents=True, exist_ok=True)
         (spec.run_dir(Path(out)) / "eval" / "summary.json").write_text("{}")
+        (spec.run_dir(Path(out)) / "timings.json").write_text("{}")
     # The encoder is in the record: the test checks that each HanoiWorld run got its task's.
     encoder = grid.pick_bundle(spec, encoder)
     record = {**dataclasses.asdict(spec), "ok": ok, "encoder": encoder, "wall_s": 0.0}
