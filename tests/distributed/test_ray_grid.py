@@ -70,8 +70,10 @@ def chaotic_encoder(task, budget, head_objective="masked", variants=("trained",)
 
 
 def _finish(out: Path, spec: grid.RunSpec) -> None:
+    """What a finished run leaves that the grid reads (archive.FINISHED_FILES)."""
     (spec.run_dir(out) / "eval").mkdir(parents=True)
     (spec.run_dir(out) / "eval" / "summary.json").write_text("{}")
+    (spec.run_dir(out) / "timings.json").write_text("{}")
 
 
 def test_run_grid_ray__same_records_and_lines_as_the_process_pool(ray_local, tmp_path, capsys):
