@@ -22,7 +22,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from hanoiworld_jax.encoder.ablation import load_run_config, load_run_frames
+from hanoiworld_jax.encoder.ablation import load_encoder_run
 from hanoiworld_jax.encoder.bundle import EncoderBundle, load_bundle
 from hanoiworld_jax.encoder.config import PretrainConfig
 from hanoiworld_jax.encoder.frames import FrameSet
@@ -33,15 +33,8 @@ from hanoiworld_jax.encoder.steps import make_head_step
 def load_run(run: Path) -> tuple[PretrainConfig, EncoderBundle, FrameSet]:
     """The run's config (as written in config.json), its bundle and its frames (the cached
     frames.npz, or the run's frame folder)."""
-    for name in ("config.json", "bundle"):
-        if not (run / name).exists():
-            raise SystemExit(
-                f"{run} has no {name}: pass the out_dir of a finished `hanoiworld "
-                "pretrain-encoder` run"
-            )
-    cfg = load_run_config(run)
     try:
-        frames = load_run_frames(run, cfg)
+        cfg, frames = load_encoder_run(run)
     except FileNotFoundError as err:
         raise SystemExit(str(err)) from None
     return cfg, load_bundle(run / "bundle"), frames

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hanoiworld_jax.encoder.ablation import load_run_config, load_run_frames
+from hanoiworld_jax.encoder.ablation import load_encoder_run
 from hanoiworld_jax.encoder.bundle import load_bundle
 from hanoiworld_jax.encoder.mlp_probe import mlp_probe
 from hanoiworld_jax.encoder.probe import (
@@ -74,15 +74,8 @@ def probe_bundles(
             length, or two rows share a name.
     """
     run = Path(run)
-    for name in ("config.json", "bundle"):
-        if not (run / name).exists():
-            raise SystemExit(
-                f"{run} has no {name}: pass the out_dir of a finished `hanoiworld "
-                "pretrain-encoder` run"
-            )
-    cfg = load_run_config(run)
     try:
-        frames = load_run_frames(run, cfg)
+        cfg, frames = load_encoder_run(run)
     except FileNotFoundError as err:
         raise SystemExit(str(err)) from None
     train, test = frames.split_episodes(cfg.holdout_fraction, cfg.seed)

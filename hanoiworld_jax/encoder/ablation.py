@@ -211,6 +211,24 @@ def load_run_frames(run_dir: str | Path, cfg: PretrainConfig) -> FrameSet:
     raise FileNotFoundError(f"{run_dir} has no frames.npz and its config names no frame_dir")
 
 
+def load_encoder_run(run_dir: str | Path) -> tuple[PretrainConfig, FrameSet]:
+    """A finished ``pretrain-encoder`` run's config and frames (its ``bundle/`` checked).
+
+    Raises:
+        FileNotFoundError: ``run_dir`` lacks config.json, bundle/ or its frames; the message
+            names what is missing and what to pass.
+    """
+    run_dir = Path(run_dir)
+    for name in ("config.json", "bundle"):
+        if not (run_dir / name).exists():
+            raise FileNotFoundError(
+                f"{run_dir} has no {name}: pass the out_dir of a finished `hanoiworld "
+                "pretrain-encoder` run"
+            )
+    cfg = load_run_config(run_dir)
+    return cfg, load_run_frames(run_dir, cfg)
+
+
 def write_ablation_bundles(
     run_dir: str | Path, seed: int | None = None, out_dir: str | Path | None = None
 ) -> dict[str, Path]:
@@ -232,14 +250,8 @@ def write_ablation_bundles(
     from hanoiworld_jax.encoder.steps import make_backbone_step, make_head_step
 
     run_dir = Path(run_dir)
-    for name in ("config.json", "bundle"):
-        if not (run_dir / name).exists():
-            raise FileNotFoundError(
-                f"{run_dir} has no {name}: pass the out_dir of a finished `hanoiworld "
-                "pretrain-encoder` run"
-            )
-    cfg = load_run_config(run_dir)
-    train, _ = load_run_frames(run_dir, cfg).split_episodes(cfg.holdout_fraction, cfg.seed)
+    cfg, frames = load_encoder_run(run_dir)
+    train, _ = frames.split_episodes(cfg.holdout_fraction, cfg.seed)
     trained = load_bundle(run_dir / VARIANT_DIRS["trained"])
     seed = cfg.seed if seed is None else int(seed)
     # pretrain_encoder's split of its root key: (backbone, head, random, steps).
