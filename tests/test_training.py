@@ -157,6 +157,14 @@ def test_train__resume_continues_counters_and_replay(tmp_path, bundle, capsys):
     assert valid.any() and np.all(calibration["pred_other"][valid] >= 0.0)
     queue = TransitionQueue.load(run_dir / "replay.npz")
     np.testing.assert_array_equal(calibration["observed"], queue.read_stream(0)["reward"])
+    # The seconds so far travel with the checkpoint: resuming the finished run (only its final
+    # evaluation is redone, as after a kill during that evaluation) keeps the training's seconds
+    # in timings.json instead of starting them from zero.
+    train(debug_config(run_dir, bundle, env_steps=60, resume=True, **curve))
+    third = json.loads((run_dir / "timings.json").read_text())
+    assert third["updates"] == 20
+    for phase in ("collect", "train", "sample"):
+        assert third[phase] == pytest.approx(second[phase]) and third[phase] > 0, phase
 
 
 def _state_template(run_dir):

@@ -196,7 +196,10 @@ class Run:
                 self._write_failed(f"the transition queue {queue_file}", err)
             ) from err
         try:
-            self.checkpointer.save(step, self.state, {"counters": counters}, force=True)
+            # The seconds so far go with the counters: a resumed run's timings.json then
+            # covers the whole run up to this checkpoint, not only its last segment.
+            record = {"counters": counters, "timings": dict(self.timings)}
+            self.checkpointer.save(step, self.state, record, force=True)
             # Synchronous: the next train step donates (frees) the state buffers being saved.
             self.checkpointer.wait_until_finished()
         except Exception as err:  # orbax wraps OS errors in many types
@@ -373,14 +376,15 @@ def _load_queue_for(run_dir: Path, step: int, counters: Counters) -> tuple[Any, 
 
 def _resume(
     cfg: TrainConfig, run_dir: Path, checkpointer: Any, template: Any
-) -> tuple[Any, Counters, Any, dict[str, Any] | None]:
+) -> tuple[Any, Counters, dict[str, float], Any, dict[str, Any] | None]:
     """Restores the newest checkpoint whose state and queue file both verify.
 
     Newer ones that fail are named in one warning line each and moved to ``damaged/``.
 
     Returns:
-        (state, counters, queue or None with ``--fresh-replay``, the recovery record for
-        ``meta.json`` or None when the newest checkpoint resumed as it was).
+        (state, counters, the seconds per phase up to the checkpoint (empty for checkpoints
+        written before they were saved), queue or None with ``--fresh-replay``, the recovery
+        record for ``meta.json`` or None when the newest checkpoint resumed as it was).
 
     Raises:
         CheckpointError: no checkpoint's state restores.
@@ -400,11 +404,12 @@ def _resume(
                 f"{checkpointer.step_directory(step)} has no valid counters in its record "
                 f"({err!r}); it was not written by `hanoiworld train`"
             ) from None
+        timings = {k: float(v) for k, v in record.get("timings", {}).items()}
         restorable.append(step)
         if cfg.fresh_replay:
-            return counters, None, False
+            return counters, timings, None, False
         queue, unpaired = _load_queue_for(run_dir, step, counters)
-        return counters, queue, unpaired
+        return counters, timings, queue, unpaired
 
     try:
         restored = checkpointer.restore_newest(template, accept)
@@ -420,7 +425,7 @@ def _resume(
         ) from None
     if restored is None:
         raise FileNotFoundError(f"--resume: {run_dir / 'checkpoints'} holds no checkpoint")
-    step, state, _, (counters, queue, unpaired), skipped = restored
+    step, state, _, (counters, timings, queue, unpaired), skipped = restored
     set_aside = []
     for bad_step, reason in skipped:
         dest = checkpointer.set_aside(bad_step, run_dir / DAMAGED_DIR)
@@ -450,7 +455,7 @@ def _resume(
             "fresh_replay": cfg.fresh_replay,
             "unpaired_replay": unpaired,
         }
-    return state, counters, queue, recovery
+    return state, counters, timings, queue, recovery
 
 
 def _previous_recoveries(run_dir: Path) -> list[dict[str, Any]]:
@@ -532,11 +537,12 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
     spec = {obs.key: obs.spec, "action": (action_shape, action_dtype)}
     checkpointer = Checkpointer(run_dir / "checkpoints", keep=cfg.keep_checkpoints)
     counters = Counters()
+    timings: dict[str, float] = {}
     queue_path = run_dir / LATEST_QUEUE
     queue = None
     if cfg.resume:
         try:
-            state, counters, queue, recovery = _resume(cfg, run_dir, checkpointer, state)
+            state, counters, timings, queue, recovery = _resume(cfg, run_dir, checkpointer, state)
         except BaseException:
             checkpointer.close()
             raise
@@ -606,6 +612,7 @@ def _open_locked(cfg: TrainConfig, run_dir: Path, losses: Mapping[str, Any]) -> 
         bar=bar,
         selection=CurveSelection(run_dir) if sched.eval_every else None,
     )
+    run.timings.update(timings)  # a resumed run's seconds so far (empty for a fresh one)
     if cfg.async_eval and sched.eval_every:
         from hanoiworld_jax.training.curves import AsyncCurveEvaluation
 
