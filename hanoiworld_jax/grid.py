@@ -726,6 +726,9 @@ def _curve_records(run_dir: Path) -> list[dict[str, Any]]:
     return [r for r in _read_jsonl(metrics) if r.get("kind") == "eval"]
 
 
+_CURVE_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
 def heldout_curves(
     budget: Budget, out: Path, path: Path, agents: Sequence[str] = AGENTS
 ) -> Path | None:
@@ -754,7 +757,11 @@ def heldout_curves(
             for ax, key in ((top, "reward_paper"), (bottom, "collision_rate")):
                 values = np.asarray([[r[key] for r in c[:points]] for c in per_seed], float)
                 label = f"{agent} ({len(per_seed)} seeds)" if ax is top else None
-                ax.plot(steps, values.mean(0), marker=".", lw=1.6, color=f"C{index}", label=label)
+                # Hollow markers of a shape per agent: rows whose seed means coincide (common
+                # at 5 curve episodes) stay visible on top of each other.
+                marker = _CURVE_MARKERS[index % len(_CURVE_MARKERS)]
+                ax.plot(steps, values.mean(0), marker=marker, mfc="none", ms=6, lw=1.6,
+                        color=f"C{index}", label=label)  # fmt: skip
                 ax.fill_between(steps, values.min(0), values.max(0), color=f"C{index}", alpha=0.15)
         bar = floor_bar(task)
         if bar is not None:
