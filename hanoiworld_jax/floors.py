@@ -8,7 +8,8 @@ discrete actions), so that a run's report can draw them without the docs folder;
 :func:`floor_bar` is the learning issue's bar: collision rate <= 0.05 and paper reward >=
 0.95 x the best safe floor's (the highest paper reward of a scripted policy whose collision
 rate is <= 0.05): highway-fast ``slower`` 86.15, merge-fast ``slower`` 55.25,
-roundabout-fast ``safe`` 34.98.
+roundabout-fast ``safe`` 34.98. A task that only draws another task's episodes differently
+(``roundabout-fast-zoom``, :data:`VIEW_OF`) has that task's floors and bar.
 """
 
 from __future__ import annotations
@@ -70,6 +71,17 @@ FLOORS: dict[str, dict[str, Floor]] = {
 """``{task: {policy: Floor}}`` (paper reward, discrete actions); tasks without scripted
 policies (gymnasium tasks given to ``--task``) have none."""
 
+VIEW_OF: dict[str, str] = {"roundabout-fast-zoom": "roundabout-fast"}
+"""``{task: the task whose simulation it draws}``: tasks of ``hanoiworld_jax.envs.TASKS`` that
+differ from another only in their ``render`` spec, so they have the same episodes seed for seed
+(``tests/envs/test_tasks.py`` checks both) and the same floors."""
+
+
+def task_floors(task: str) -> dict[str, Floor]:
+    """The scripted floors of ``task`` (a view variant's are its base task's); {} if none."""
+    return FLOORS.get(VIEW_OF.get(task, task), {})
+
+
 MAX_COLLISION_RATE = 0.05
 """The bar's collision rate."""
 REWARD_FRACTION = 0.95
@@ -95,7 +107,7 @@ class FloorBar:
 
 def floor_bar(task: str) -> FloorBar | None:
     """The bar of ``task`` (None where the task has no scripted floors)."""
-    floors = FLOORS.get(task)
+    floors = task_floors(task)
     if not floors:
         return None
     safe = {name: f for name, f in floors.items() if f.collision_rate <= MAX_COLLISION_RATE}
@@ -105,7 +117,7 @@ def floor_bar(task: str) -> FloorBar | None:
     return FloorBar(task, best, REWARD_FRACTION * safe[best].reward_paper)
 
 
-__all__ = ["FLOORS", "Floor", "FloorBar", "floor_bar"]
+__all__ = ["FLOORS", "VIEW_OF", "Floor", "FloorBar", "floor_bar", "task_floors"]
 
 
 # ------------------------------------------- when a learning curve reaches the bar

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hanoiworld_jax.floors import FLOORS, floor_bar
+from hanoiworld_jax.floors import FLOORS, floor_bar, task_floors
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "floors" / "floors.json"
 
@@ -61,3 +61,10 @@ def test_floors_script__scores_cells_from_the_given_first_seed(tmp_path):
     assert cell["seeds"] == [100000, 100001]
     episodes = (out / "merge-fast_idle" / "episodes.jsonl").read_text().splitlines()
     assert [json.loads(line)["seed"] for line in episodes] == [100000, 100001]
+
+
+def test_floor_bar__a_view_variant_has_its_base_tasks_floors_and_bar():
+    assert task_floors("roundabout-fast-zoom") == FLOORS["roundabout-fast"]
+    zoom, base = floor_bar("roundabout-fast-zoom"), floor_bar("roundabout-fast")
+    assert (zoom.policy, zoom.reward_paper) == (base.policy, base.reward_paper)
+    assert task_floors("hanoiworld/bandit") == {}

@@ -1,19 +1,25 @@
 """The paper's driving tasks as gymnasium environments with 64x64 RGB frames. Host code.
 
-Six tasks, all on highway-env 1.12.1's ``-v0`` ids (the paper predates the ``-v1`` ids, whose NPCs
+Seven tasks, all on highway-env 1.12.1's ``-v0`` ids (the paper predates the ``-v1`` ids, whose NPCs
 behave differently), all with a 5 Hz policy (one action per 0.2 s):
 
-======================  ==================  ====================================  ===========
-task                    highway-env id      changes to the id's defaults          step limit
-======================  ==================  ====================================  ===========
-``highway``             highway-v0          50 vehicles, density 1.5              200
-``merge``               merge-v0            --                                    800
-``roundabout``          roundabout-v0       --                                    800
-``highway-fast``        highway-fast-v0     (its own 20 vehicles, 3 lanes, 5 Hz   200
-                                            simulation, no NPC-NPC collisions)
-``merge-fast``          merge-v0            simulation_frequency 5                800
-``roundabout-fast``     roundabout-v0       simulation_frequency 5                800
-======================  ==================  ====================================  ===========
+========================  ==================  ====================================  ===========
+task                      highway-env id      changes to the id's defaults          step limit
+========================  ==================  ====================================  ===========
+``highway``               highway-v0          50 vehicles, density 1.5              200
+``merge``                 merge-v0            --                                    800
+``roundabout``            roundabout-v0       --                                    800
+``highway-fast``          highway-fast-v0     (its own 20 vehicles, 3 lanes, 5 Hz   200
+                                              simulation, no NPC-NPC collisions)
+``merge-fast``            merge-v0            simulation_frequency 5                800
+``roundabout-fast``       roundabout-v0       simulation_frequency 5                800
+``roundabout-fast-zoom``  roundabout-v0       roundabout-fast, drawn at 1.5 px/m    800
+========================  ==================  ====================================  ===========
+
+``roundabout-fast-zoom`` is ``roundabout-fast``'s simulation (the same episodes seed for seed,
+so the same scripted floors) seen closer: 1.5 px/m instead of 1.0, a 43 m square instead of
+64 m, cars 7.5 x 3 px instead of 5 x 2. It tests whether the frame agents' roundabout crashes
+come from what a 64 x 64 frame resolves (the README's "finer view of the ring").
 
 Each env keeps its own end (highway: ``duration`` 40 s = 200 steps, highway-fast 30 s = 151
 steps (highway-env's time accumulates 0.2 s in floating point and stops at time >= 30); merge:
@@ -128,6 +134,10 @@ _KINEMATICS_RANGES: dict[str, dict[str, list[float]]] = {
 
 HIGHWAY_RENDER = RenderSpec(scaling=1.25, centering=(0.25, 0.5))
 ROUNDABOUT_RENDER = RenderSpec(scaling=1.0, centering=(0.5, 0.6))
+ROUNDABOUT_ZOOM_RENDER = RenderSpec(scaling=1.5, centering=(0.5, 0.6))
+"""The zoomed roundabout view: at 1.5 px/m the ring's near half and the entry stay in view
+(2.0 px/m loses the ring traffic that is about to reach the entry), and a car covers 2.25x
+the pixels it does at 1.0."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -228,8 +238,18 @@ TASKS: dict[str, TaskSpec] = {
         reward_params=reward_lib.ROUNDABOUT_REWARD,
         render=ROUNDABOUT_RENDER,
     ),
+    "roundabout-fast-zoom": TaskSpec(
+        name="roundabout-fast-zoom",
+        env_id="roundabout-v0",
+        env_config={"simulation_frequency": 5},
+        max_episode_steps=800,
+        policy_frequency=5,
+        continuous_ok=False,
+        reward_params=reward_lib.ROUNDABOUT_REWARD,
+        render=ROUNDABOUT_ZOOM_RENDER,
+    ),
 }
-"""The paper's tasks and their CPU-friendly variants, by name."""
+"""The paper's tasks, their CPU-friendly variants and a closer view of one, by name."""
 
 
 def _valid(values: Any) -> str:

@@ -578,12 +578,12 @@ def calibration_summary(data: dict[str, np.ndarray]) -> dict[str, float]:
 def _floors(task: str, reward_key: str) -> dict[str, tuple[float, float]]:
     """``{policy: (reward, collision_rate)}`` of the task's scripted floors (paper reward
     mode: the floors table is in it; env reward: its env column)."""
-    from hanoiworld_jax.floors import FLOORS
+    from hanoiworld_jax.floors import task_floors
 
     field = "reward_env" if reward_key == "reward_env" else "reward_paper"
     return {
         name: (getattr(floor, field), floor.collision_rate)
-        for name, floor in FLOORS.get(task, {}).items()
+        for name, floor in task_floors(task).items()
     }
 
 

@@ -8,6 +8,7 @@ import pytest
 from hanoiworld_jax.envs import TASKS, TERM_NAMES, make_env
 from hanoiworld_jax.envs import reward as rw
 from hanoiworld_jax.envs.tasks import IDLE, SLOWER
+from hanoiworld_jax.floors import VIEW_OF
 
 INFO_KEYS = {
     "crashed", "offroad", "speed", "forward_speed", "progress", "lane_change", "reward_env",
@@ -30,6 +31,7 @@ def ego_pixels(frame):
 def test_tasks__ids_limits_and_frequency():
     assert set(TASKS) == {
         "highway", "merge", "roundabout", "highway-fast", "merge-fast", "roundabout-fast",
+        "roundabout-fast-zoom",
     }  # fmt: skip
     ids = {name: t.env_id for name, t in TASKS.items()}
     assert ids["highway-fast"] == "highway-fast-v0" and ids["merge-fast"] == "merge-v0"
@@ -37,10 +39,41 @@ def test_tasks__ids_limits_and_frequency():
     assert limits == {
         "highway": 200, "merge": 800, "roundabout": 800,
         "highway-fast": 200, "merge-fast": 800, "roundabout-fast": 800,
+        "roundabout-fast-zoom": 800,
     }  # fmt: skip
     assert all(t.policy_frequency == 5 for t in TASKS.values())
     assert TASKS["highway"].env_config == {"vehicles_count": 50, "vehicles_density": 1.5}
     assert TASKS["roundabout-fast"].env_config["simulation_frequency"] == 5
+
+
+@pytest.mark.parametrize("variant", sorted(VIEW_OF))
+def test_view_variant__same_episodes_as_its_base_task_seen_closer(variant):
+    """A view variant (its floors are its base task's) differs only in how frames are drawn:
+    the same episode step for step under the same actions, a bigger ego in the frame."""
+    base = VIEW_OF[variant]
+    fields = {f: getattr(TASKS[base], f) for f in ("env_id", "env_config", "max_episode_steps")}
+    assert {f: getattr(TASKS[variant], f) for f in fields} == fields
+    assert TASKS[variant].render.scaling > TASKS[base].render.scaling
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 5, size=30)
+    episodes = {}
+    for name in (base, variant):
+        env = make_env(name)
+        obs, _ = env.reset(seed=7)
+        steps, ego = [], [ego_pixels(obs)]
+        for a in actions:
+            obs, reward, terminated, truncated, info = env.step(int(a))
+            steps.append((reward, info["crashed"], info["speed"], terminated, truncated))
+            ego.append(ego_pixels(obs))
+            if terminated or truncated:
+                break
+        env.close()
+        episodes[name] = (steps, ego)
+    assert episodes[variant][0] == episodes[base][0]
+    # Pixel area grows with the square of the scale (1.5 px/m against 1.0: 2.25x).
+    ratio = np.mean(episodes[variant][1]) / np.mean(episodes[base][1])
+    expected = (TASKS[variant].render.scaling / TASKS[base].render.scaling) ** 2
+    assert ratio == pytest.approx(expected, rel=0.3)
 
 
 def test_make_env__unknown_task_lists_valid_tasks():
