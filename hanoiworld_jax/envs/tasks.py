@@ -238,18 +238,13 @@ TASKS: dict[str, TaskSpec] = {
         reward_params=reward_lib.ROUNDABOUT_REWARD,
         render=ROUNDABOUT_RENDER,
     ),
-    "roundabout-fast-zoom": TaskSpec(
-        name="roundabout-fast-zoom",
-        env_id="roundabout-v0",
-        env_config={"simulation_frequency": 5},
-        max_episode_steps=800,
-        policy_frequency=5,
-        continuous_ok=False,
-        reward_params=reward_lib.ROUNDABOUT_REWARD,
-        render=ROUNDABOUT_ZOOM_RENDER,
-    ),
 }
 """The paper's tasks, their CPU-friendly variants and a closer view of one, by name."""
+
+# The closer view of the ring: roundabout-fast's simulation in every field but the drawing.
+TASKS["roundabout-fast-zoom"] = dataclasses.replace(
+    TASKS["roundabout-fast"], name="roundabout-fast-zoom", render=ROUNDABOUT_ZOOM_RENDER
+)
 
 
 def _valid(values: Any) -> str:
