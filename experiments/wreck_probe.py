@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from hanoiworld_jax.encoder.probe import RidgePath, pixel_features
+
 LAMBDAS: tuple[float, ...] = (1e1, 1e2, 1e3, 1e4)
 """Ridge strengths tried (on standardised features; all are reported)."""
 
@@ -114,27 +116,24 @@ def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
 def ridge_oof_scores(
     x: np.ndarray, targets: np.ndarray, groups: np.ndarray, lambdas=LAMBDAS, folds: int = 5
 ) -> dict[float, np.ndarray]:
-    """Out-of-fold scores of linear ridge fits, per ridge strength.
+    """Out-of-fold scores of linear ridge fits (``encoder.probe.RidgePath``: standardised
+    features, one decomposition for every strength), per ridge strength.
 
     Args:
-        x: ``[N, D]`` features; standardised per fold on its training rows.
+        x: ``[N, D]`` features.
         targets: ``[N, K]`` regression targets (±1 per label).
         groups: ``[N]`` ints; rows of one group (an episode) share a fold (``group % folds``).
 
     Returns:
-        ``{lambda: [N, K]}``. Solved in kernel form (``N`` rows, whatever ``D``)."""
-    x = np.asarray(x, np.float64)
+        ``{lambda: [N, K]}``."""
     scores = {lam: np.zeros(targets.shape) for lam in lambdas}
     for fold in range(folds):
         test = groups % folds == fold
         if not test.any():
             continue
-        mean, std = x[~test].mean(0), x[~test].std(0) + 1e-6
-        train_x, test_x = (x[~test] - mean) / std, (x[test] - mean) / std
-        gram, cross = train_x @ train_x.T, test_x @ train_x.T
+        path = RidgePath(x[~test], targets[~test])
         for lam in lambdas:
-            dual = np.linalg.solve(gram + lam * np.eye(len(gram)), targets[~test])
-            scores[lam][test] = cross @ dual
+            scores[lam][test] = path.predict(x[test], lam)
     return scores
 
 
@@ -146,8 +145,7 @@ def features(data: dict, task: str, source: str, keep: np.ndarray) -> np.ndarray
         raise SystemExit(f"error: the data has no frames of {task!r} (it has {sorted(data)})")
     frames = data[key]
     if source == "pixels":
-        n, h, w, c = frames[keep].shape
-        return frames[keep].reshape(n, h // 2, 2, w // 2, 2, c).mean((2, 4)).reshape(n, -1)
+        return pixel_features(frames[keep])
     from hanoiworld_jax.encoder.bundle import load_bundle
 
     bundle = load_bundle(source)
