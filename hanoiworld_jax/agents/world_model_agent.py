@@ -310,12 +310,21 @@ def _world_model_loss(
         params["rssm"], embed, agent.action_vector(batch["action"]), batch["is_first"], key
     )
     feat = RSSM.features(post_states)
+    # The features imagination gives the heads: h_t with a sample of the prior p(z_t|h_t),
+    # for the (off by default) reward_prior and continuation_prior terms. Its uniforms come
+    # from a key folded off `key`, so the posterior's samples are those of a model without it.
+    prior_uniform = jax.random.uniform(jax.random.fold_in(key, 1), prior.shape[:-1])
+    prior_feat = RSSM.features(
+        {"deter": post_states["deter"], "stoch": RSSM.sample(prior_uniform, prior)}
+    )
     outputs = {
         "decoded": agent.obs_model.decode(params["obs"], feat),
         "reward_logits": agent.reward_head.apply(params["reward"], feat),
         "cont_logit": agent.cont_head.apply(params["cont"], feat),
         "post_log_probs": post,
         "prior_log_probs": prior,
+        "prior_reward_logits": agent.reward_head.apply(params["reward"], prior_feat),
+        "prior_cont_logit": agent.cont_head.apply(params["cont"], prior_feat),
     }
     targets = {
         "obs": obs,
@@ -339,6 +348,9 @@ def _world_model_loss(
             decoded=outputs["decoded"],
             reward_logits=outputs["reward_logits"],
             cont_logit=outputs["cont_logit"],
+            prior_feat=prior_feat,
+            prior_reward_logits=outputs["prior_reward_logits"],
+            prior_cont_logit=outputs["prior_cont_logit"],
             reward=targets["reward"],
             cont=targets["cont"],
             is_first=batch["is_first"],

@@ -9,6 +9,13 @@ The paper's "RSSM-dynamic model training" (DreamerV3):
 - ``eq:L_rep``  L_rep = max(1, KL(q(z_t|h_t,x_t) || sg(p(z_t|h_t)))): ``representation``.
 - L_model = L_pred + 0.5 L_dyn + 0.1 L_rep (:class:`WorldModelLossScales`).
 
+NOT the paper's, off by default (scale 0): ``reward_prior`` and ``continuation_prior``, the
+reward and continue terms again from the prior's features (h_t, z_t ~ p(z_t|h_t)), the
+features imagination gives the heads. The paper's heads learn only from the posterior, which
+has seen o_t: a crash that is plain in o_t can stay unforeseen by the prior that the
+actor-critic imagines with. At scale 0 they are still reported (``loss/reward_prior``: how well
+imagination one step ahead knows the reward) and get no gradient.
+
 Every loss here receives network outputs and targets and never calls a network. A registry of
 named losses (:func:`make_world_model_losses`) pairs with :class:`WorldModelLossScales`, whose
 field names must equal the registry keys; :func:`world_model_loss` reports ``loss/<name>`` plus
@@ -63,6 +70,10 @@ class WorldModelLossInputs:
             pixels: [B, T, 64, 64, 3] in [-0.5, 0.5] space) (grad).
         reward_logits: [B, T, K_r] two-hot reward logits over ``bins`` (grad).
         cont_logit: [B, T] continue logit (grad).
+        prior_feat: [B, T, D + S*K] features (h_t, z_t) with z_t a straight-through one-hot
+            sample of the prior p(z_t|h_t): what imagination feeds the heads (grad).
+        prior_reward_logits: [B, T, K_r] the reward head on ``prior_feat`` (grad).
+        prior_cont_logit: [B, T] the continue head on ``prior_feat`` (grad).
         reward: [B, T] float32 observed rewards r_t (the reward term's target).
         cont: [B, T] float32 targets c_t = 1 - is_terminal_t.
         is_first: [B, T] bool, o_t starts an episode (the RSSM state was reset there).
@@ -80,6 +91,9 @@ class WorldModelLossInputs:
     decoded: Any
     reward_logits: Array
     cont_logit: Array
+    prior_feat: Array
+    prior_reward_logits: Array
+    prior_cont_logit: Array
     reward: Array
     cont: Array
     is_first: Array
@@ -100,6 +114,12 @@ class WorldModelLossScales:
     """eq:L_dyn (DreamerV3 2023 and the paper: 0.5)."""
     representation: float = 0.1
     """eq:L_rep (0.1)."""
+    reward_prior: float = 0.0
+    """NOT the paper's (0: reported, no gradient): the reward term from the prior's features
+    (h_t, z_t ~ p(z_t|h_t)), so that imagination foresees the reward of o_t from o_{<t}."""
+    continuation_prior: float = 0.0
+    """NOT the paper's (0: reported, no gradient): the continue term from the prior's features,
+    so that imagination foresees a crash one step before the posterior sees it."""
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -207,7 +227,9 @@ def make_world_model_losses(
 
     Each entry maps ``(outputs, targets)`` to a ``[B, T]`` loss. ``outputs`` holds
     ``decoded`` (whatever the observation model's decoder emits), ``reward_logits`` [B,T,K],
-    ``cont_logit`` [B,T], ``post_log_probs`` and ``prior_log_probs`` [B,T,S,K]; ``targets``
+    ``cont_logit`` [B,T], ``post_log_probs`` and ``prior_log_probs`` [B,T,S,K],
+    ``prior_reward_logits`` [B,T,K] and ``prior_cont_logit`` [B,T] (the heads on the prior's
+    features); ``targets``
     holds ``obs`` (the observation model's target), ``reward`` [B,T] and ``cont`` [B,T].
 
     Args:
@@ -228,6 +250,12 @@ def make_world_model_losses(
         ),
         "representation": lambda out, tgt: representation_loss(
             out["post_log_probs"], out["prior_log_probs"], free_bits
+        ),
+        "reward_prior": lambda out, tgt: reward_loss(
+            out["prior_reward_logits"], tgt["reward"], bins
+        ),
+        "continuation_prior": lambda out, tgt: continuation_loss(
+            out["prior_cont_logit"], tgt["cont"]
         ),
     }
 
@@ -254,6 +282,9 @@ def world_model_loss(
 ) -> tuple[Array, dict[str, Array]]:
     """L_model = sum_name scale_name * loss_name per step, and its metrics.
 
+    A term of scale 0 is reported and stopped from the gradient, so that it costs no backward
+    pass and leaves the gradients exactly those of the other terms.
+
     Args:
         losses: the registry (:func:`make_world_model_losses`, possibly extended by
             :func:`~hanoiworld_jax.losses.extend.extend_registry`).
@@ -271,6 +302,8 @@ def world_model_loss(
     metrics: dict[str, Array] = {}
     for name, fn in losses.items():
         value = fn(outputs, targets)
+        if isinstance(weights[name], (int, float)) and weights[name] == 0.0:
+            value = jax.lax.stop_gradient(value)
         metrics[f"loss/{name}"] = jnp.mean(value)
         weighted = weights[name] * value
         total = weighted if total is None else total + weighted

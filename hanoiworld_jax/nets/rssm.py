@@ -182,7 +182,7 @@ class RSSM:
         return jax.vmap(lambda k: self.noise(k, batch_size))(keys)
 
     @staticmethod
-    def _sample(uniform: Array, log_probs: Array) -> Array:
+    def sample(uniform: Array, log_probs: Array) -> Array:
         """Straight-through one-hot samples [N, S, K] of [N, S] given uniforms."""
         dist = dists.StraightThroughOneHotCategorical.from_log_probs(log_probs)
         return dist.sample_from_uniform(uniform)
@@ -219,7 +219,7 @@ class RSSM:
         prior = self.log_probs(self._apply(params, RSSMNet.prior_logits, deter))
         return {
             "deter": deter,
-            "stoch": self._sample(self.noise(key, deter.shape[0]), prior),
+            "stoch": self.sample(self.noise(key, deter.shape[0]), prior),
         }, prior
 
     def obs_step(
@@ -252,7 +252,7 @@ class RSSM:
         embed_proj = self._apply(params, RSSMNet.embed_proj, embed)
         post = self.log_probs(self._apply(params, RSSMNet.posterior_logits, deter, embed_proj))
         prior = self.log_probs(self._apply(params, RSSMNet.prior_logits, deter))
-        stoch = self._sample(self.noise(key, deter.shape[0]), post)
+        stoch = self.sample(self.noise(key, deter.shape[0]), post)
         return {"deter": deter, "stoch": stoch}, post, prior
 
     def observe(
@@ -303,7 +303,7 @@ class RSSM:
             post = self.log_probs(
                 self._apply(params, RSSMNet.posterior_logits, deter, embed_proj_t)
             )
-            stoch = self._sample(noise_t, post)
+            stoch = self.sample(noise_t, post)
             return {"deter": deter, "stoch": stoch}, (deter, stoch, post)
 
         time_major = (
@@ -351,7 +351,7 @@ class RSSM:
             stoch_flat = flatten_trailing(state["stoch"], 2)
             deter = self._apply(params, RSSMNet.gru_step, state["deter"], stoch_flat, action)
             prior = self.log_probs(self._apply(params, RSSMNet.prior_logits, deter))
-            state = {"deter": deter, "stoch": self._sample(noise_t, prior)}
+            state = {"deter": deter, "stoch": self.sample(noise_t, prior)}
             return state, (state, record)
 
         _, (states, records) = jax.lax.scan(step, start, (policy_keys, noise))

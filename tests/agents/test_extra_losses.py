@@ -130,7 +130,9 @@ def steps(cfg):
 def test_train_step__without_user_terms_gives_the_numbers_from_before(steps):
     _, out = steps
     _, metrics = out["plain"]
-    assert set(metrics) == set(REFERENCE) | {"finite"}
+    # The prior-feature terms (scale 0 by default) are reported and leave the rest unchanged.
+    new_metrics = {"finite", "loss/reward_prior", "loss/continuation_prior"}
+    assert set(metrics) == set(REFERENCE) | new_metrics
     for name, value in REFERENCE.items():
         np.testing.assert_allclose(metrics[name], value, rtol=1e-5, atol=1e-6, err_msg=name)
 

@@ -44,6 +44,8 @@ def test_world_model_loss__extended_registry_hand_values():
         "cont_logit": jnp.zeros((1, 2)),
         "post_log_probs": log_probs,
         "prior_log_probs": log_probs,
+        "prior_reward_logits": jnp.zeros((1, 2, 5)),
+        "prior_cont_logit": jnp.zeros((1, 2)),
     }
     targets = {"obs": jnp.zeros((1, 2, 1)), "reward": jnp.zeros((1, 2)), "cont": jnp.ones((1, 2))}
     base_total, base = wm.world_model_loss(registry, wm.WorldModelLossScales(), outputs, targets)

@@ -83,6 +83,8 @@ def test_world_model_loss__weighted_sum_and_metric_names():
         "cont_logit": jnp.zeros((1, 1)),
         "post_log_probs": q,
         "prior_log_probs": p,
+        "prior_reward_logits": jnp.zeros((1, 1, 5)),
+        "prior_cont_logit": jnp.full((1, 1), 2.0),
     }
     targets = {
         "obs": jnp.full((1, 1, 2), math.e - 1.0),
@@ -97,13 +99,46 @@ def test_world_model_loss__weighted_sum_and_metric_names():
         "continuation": math.log(2.0),
         "dynamics": kl,
         "representation": kl,
+        "reward_prior": math.log(5.0),
+        "continuation_prior": math.log1p(math.exp(-2.0)),
     }
     for name, value in expected.items():
         np.testing.assert_allclose(metrics[f"loss/{name}"], value, rtol=1e-5, err_msg=name)
+    # The prior-feature terms are reported but weigh 0 by default (the paper's loss).
     model = 2.0 + math.log(5.0) + math.log(2.0) + 0.5 * kl + 0.1 * kl
     np.testing.assert_allclose(total, [[model]], rtol=1e-5)
     np.testing.assert_allclose(metrics["loss/model"], model, rtol=1e-5)
     np.testing.assert_allclose(metrics["loss/kl"], kl, rtol=1e-5)
+    scales = wm.WorldModelLossScales(reward_prior=1.0, continuation_prior=0.5)
+    total, _ = wm.world_model_loss(registry, scales, outputs, targets)
+    with_prior = model + math.log(5.0) + 0.5 * math.log1p(math.exp(-2.0))
+    np.testing.assert_allclose(total, [[with_prior]], rtol=1e-5)
+
+
+def test_world_model_loss__a_zero_scale_term_has_no_gradient():
+    """Scale 0 stops the term's gradient (a term that weighs nothing costs no backward pass);
+    a positive scale passes it."""
+    bins = dists.symlog_bins(5, limit=2.0)
+    registry = wm.make_world_model_losses(bins=bins, free_bits=1.0)
+    log_probs = jnp.log(jnp.full((1, 1, 1, 2), 0.5))
+    targets = {"obs": jnp.zeros((1, 1, 1)), "reward": jnp.ones((1, 1)), "cont": jnp.ones((1, 1))}
+
+    def total(prior_cont_logit, scales):
+        outputs = {
+            "decoded": jnp.zeros((1, 1, 1)),
+            "reward_logits": jnp.zeros((1, 1, 5)),
+            "cont_logit": jnp.zeros((1, 1)),
+            "post_log_probs": log_probs,
+            "prior_log_probs": log_probs,
+            "prior_reward_logits": jnp.zeros((1, 1, 5)),
+            "prior_cont_logit": prior_cont_logit,
+        }
+        return wm.world_model_loss(registry, scales, outputs, targets)[0].sum()
+
+    logit = jnp.zeros((1, 1))
+    assert float(jax.grad(total)(logit, wm.WorldModelLossScales())[0, 0]) == 0.0
+    on = jax.grad(total)(logit, wm.WorldModelLossScales(continuation_prior=1.0))
+    np.testing.assert_allclose(on, [[-0.5]], rtol=1e-6)  # d/dx -log sigmoid(x) at 0
 
 
 def test_world_model_loss__registry_scale_mismatch_is_an_error():
