@@ -16,7 +16,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from hanoiworld_jax.agents import world_model_agent as wma
 from hanoiworld_jax.agents.config import ActionSpec, agent_config
