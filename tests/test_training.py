@@ -91,6 +91,13 @@ def test_train__debug_run_writes_the_whole_run_directory_and_refuses_to_overwrit
         assert train_records[-1][key] is not None, key
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["updates"] == 20 and timings["env_steps"] == 60
+    # Training episodes carry the driving tasks' wreck fields, and the report counts them.
+    episodes = read_metrics(run_dir / "metrics.jsonl", kind="episode")
+    assert episodes, "60 random-policy steps on highway-fast finish at least one episode"
+    for record in episodes:
+        assert record["npc_crashed"] in (0.0, 1.0)
+        assert record["crashed_after_npc_crash"] <= record["crashed"]
+    assert f"Training episodes: {len(episodes)}, " in (run_dir / "report.md").read_text()
     assert (run_dir / "checkpoints" / "20").exists()
     # A finished run is never overwritten: training into it again asks for --resume (this
     # run's directory serves, rather than a second run of its own: a minute of CI less).
@@ -491,3 +498,22 @@ def test_train__action_repeat_reaches_collection_and_evaluation(tmp_path, bundle
     evaluate_run(EvalConfig(run_dir=run_dir, episodes=1, seed=100_000, out=tmp_path / "again"))
     (again,) = [json.loads(line) for line in (tmp_path / "again" / "episodes.jsonl").open()]
     assert {n for _, n in steps[:-1]} == {2} and again["length"] == sum(n for _, n in steps)
+
+
+def test_training_episode_lines__counts_crashes_and_wrecks():
+    from hanoiworld_jax.training.report import training_episode_lines
+
+    assert training_episode_lines([]) == []
+    plain = [{"crashed": 1.0}, {"crashed": 0.0}]  # a task without the wreck fields
+    assert training_episode_lines(plain) == ["Training episodes: 2, 1 ended in a crash.", ""]
+    driving = [
+        {"crashed": 1.0, "npc_crashed": 1.0, "crashed_after_npc_crash": 1.0},
+        {"crashed": 1.0, "npc_crashed": 1.0, "crashed_after_npc_crash": 0.0},
+        {"crashed": 0.0, "npc_crashed": 1.0, "crashed_after_npc_crash": 0.0},
+        {"crashed": 0.0, "npc_crashed": 0.0, "crashed_after_npc_crash": 0.0},
+    ]
+    (line, _) = training_episode_lines(driving)
+    assert line == (
+        "Training episodes: 4, 2 ended in a crash; 3 had an NPC wreck (other vehicles crashed) "
+        "by their end, and in 1 the ego crashed after one was on the road."
+    )

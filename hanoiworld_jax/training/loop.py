@@ -743,17 +743,22 @@ def record_chunk(run: Run, spec: PolicySpec, calls: int, result: Any, seconds: f
     for ep in result.episodes:
         counters.episodes += 1
         run.last_return = ep.episode_return
-        run.logger.write(
-            counters.env_steps,
-            {
-                "return": ep.episode_return,
-                "length": ep.length,
-                "crashed": float(bool(ep.crashed)),
-                "reward_paper": ep.reward_paper,
-                "reward_env": ep.reward_env,
-            },
-            kind="episode",
-        )
+        record = {
+            "return": ep.episode_return,
+            "length": ep.length,
+            "crashed": float(bool(ep.crashed)),
+            "reward_paper": ep.reward_paper,
+            "reward_env": ep.reward_env,
+        }
+        # The driving tasks' wreck fields (envs.tasks): how much of the experience holds an NPC
+        # wreck, and how often the ego hit one (the roundabout's main crash).
+        if "npc_crashed" in ep.info:
+            record["npc_crashed"] = float(ep.info["npc_crashed"] > 0)
+        if "npc_crashed_before" in ep.info and ep.crashed is not None:
+            record["crashed_after_npc_crash"] = float(
+                bool(ep.crashed) and ep.info["npc_crashed_before"] > 0
+            )
+        run.logger.write(counters.env_steps, record, kind="episode")
     if run.bar is not None:
         run.bar.update(calls * sched.num_envs)
 

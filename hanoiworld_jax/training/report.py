@@ -36,6 +36,8 @@ WORLD_MODEL_CURVES = {
     "loss/representation": "representation loss",
     "loss/reward": "reward loss",
     "loss/decoder": "embedding decoder loss",
+    "loss/reward_prior": "reward loss, prior's features",
+    "loss/continuation_prior": "continue loss, prior's features",
 }
 """Metric key -> panel title of the world-model figure (RSSM agents)."""
 
@@ -125,6 +127,23 @@ def learning_curve_lines(run_dir: Path, task: str) -> list[str]:
             f">= {bar.reward_paper:.2f} (0.95 x `{bar.policy}`): {verdict}.",
         ]
     return [*lines, ""]
+
+
+def training_episode_lines(episodes: list[dict]) -> list[str]:
+    """The training episodes' counts: crashes and, on the driving tasks, NPC wrecks."""
+    if not episodes:
+        return []
+    crashed = sum(bool(r.get("crashed")) for r in episodes)
+    line = f"Training episodes: {len(episodes)}, {crashed} ended in a crash"
+    wrecks = [r for r in episodes if r.get("npc_crashed") is not None]
+    if wrecks:
+        with_wreck = sum(bool(r["npc_crashed"]) for r in wrecks)
+        after = sum(bool(r.get("crashed_after_npc_crash")) for r in wrecks)
+        line += (
+            f"; {with_wreck} had an NPC wreck (other vehicles crashed) by their end, and in "
+            f"{after} the ego crashed after one was on the road"
+        )
+    return [line + ".", ""]
 
 
 def calibration_lines(run_dir: Path) -> list[str]:
@@ -264,6 +283,7 @@ def write_run_report(
         "Figures: " + ", ".join(f"`{f}`" for f in figures) + ".",
         "Video: " + (", ".join(f"`eval/{v.name}`" for v in videos) if videos else "none") + ".",
         "",
+        *training_episode_lines(episodes),
         *learning_curve_lines(run_dir, summary.get("task", "")),
         *calibration_lines(run_dir),
     ]
