@@ -7,7 +7,8 @@ the posterior's own reading of the crash step (it has seen the crash: the heads 
 
 For each held-out episode the run's own evaluation crashed in (``<run>/<sub>/episodes.jsonl``), this
 replays the episode under the greedy policy (``imagine.record_episode``: the evaluation's
-episode again), computes the posterior states, and from every step t0 rolls the prior k steps
+episode again, usually: a replay that no longer crashes is listed and not counted), computes
+the posterior states, and from every step t0 rolls the prior k steps
 open-loop under the real actions (the prior's mode z, as ``hanoiworld imagine``). It reports,
 per k, the continue probability and the reward the heads give the crash step (rolled from k
 before it) and, as the false-alarm side, the mean and 5th percentile of the continue probability
@@ -99,7 +100,9 @@ def foresight(run_dir: Path, checkpoint: str, sub: str, ks: list[int]) -> dict[s
             episode["action"][None],
             jax.random.PRNGKey(seed),
         )
-        for k in ks:
+        # The replay can differ from the evaluation's episode (the agent's arithmetic at batch
+        # 1 against the evaluation's; an arg-max tie flips): only a crash replayed is counted.
+        for k in ks if row["crashed_again"] else ():
             if k >= steps:
                 continue
             cont, reward = rolled_heads(trained.agent, world_model, states, episode["action"], k)
