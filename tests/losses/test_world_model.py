@@ -71,21 +71,26 @@ def test_free_bits__no_gradient_below_the_floor():
     np.testing.assert_array_equal(g_p, 0.0)
 
 
+def _outputs(post, prior, obs_dim, prior_cont_logit):
+    """One step's network outputs [1, 1, ...] with zero logits (5 reward bins)."""
+    return {
+        "decoded": jnp.zeros((1, 1, obs_dim)),
+        "reward_logits": jnp.zeros((1, 1, 5)),
+        "cont_logit": jnp.zeros((1, 1)),
+        "post_log_probs": post,
+        "prior_log_probs": prior,
+        "prior_reward_logits": jnp.zeros((1, 1, 5)),
+        "prior_cont_logit": prior_cont_logit,
+    }
+
+
 def test_world_model_loss__weighted_sum_and_metric_names():
     bins = dists.symlog_bins(5, limit=2.0)
     registry = wm.make_world_model_losses(bins=bins, free_bits=1.0)
     assert set(registry) == {f.name for f in dataclasses.fields(wm.WorldModelLossScales)}
     q = _log_probs([[[[0.5, 0.5]]]])
     p = _log_probs([[[[0.01, 0.99]]]])
-    outputs = {
-        "decoded": jnp.zeros((1, 1, 2)),
-        "reward_logits": jnp.zeros((1, 1, 5)),
-        "cont_logit": jnp.zeros((1, 1)),
-        "post_log_probs": q,
-        "prior_log_probs": p,
-        "prior_reward_logits": jnp.zeros((1, 1, 5)),
-        "prior_cont_logit": jnp.full((1, 1), 2.0),
-    }
+    outputs = _outputs(q, p, obs_dim=2, prior_cont_logit=jnp.full((1, 1), 2.0))
     targets = {
         "obs": jnp.full((1, 1, 2), math.e - 1.0),
         "reward": jnp.zeros((1, 1)),
@@ -124,15 +129,7 @@ def test_world_model_loss__a_zero_scale_term_has_no_gradient():
     targets = {"obs": jnp.zeros((1, 1, 1)), "reward": jnp.ones((1, 1)), "cont": jnp.ones((1, 1))}
 
     def total(prior_cont_logit, scales):
-        outputs = {
-            "decoded": jnp.zeros((1, 1, 1)),
-            "reward_logits": jnp.zeros((1, 1, 5)),
-            "cont_logit": jnp.zeros((1, 1)),
-            "post_log_probs": log_probs,
-            "prior_log_probs": log_probs,
-            "prior_reward_logits": jnp.zeros((1, 1, 5)),
-            "prior_cont_logit": prior_cont_logit,
-        }
+        outputs = _outputs(log_probs, log_probs, obs_dim=1, prior_cont_logit=prior_cont_logit)
         return wm.world_model_loss(registry, scales, outputs, targets)[0].sum()
 
     logit = jnp.zeros((1, 1))
