@@ -62,6 +62,10 @@ class WorldModelConfig:
     z_{t-1}'s, as in DreamerV3's 2024 RSSM) or "concat" (one layer on [z_{t-1}, a_{t-1}], the
     2023 code). With "concat" the one-hot action is 1 of S + 1 active inputs and the prior
     barely used it (README, "Deviations from the paper")."""
+    cont_reads: str = "feat"
+    """What the continue head reads: "feat", (h_t, z_t) as in DreamerV3 and the paper, or
+    "stoch", z_t alone (NOT the paper's): h_t, which has not seen o_t, then cannot memorise the
+    replayed crashes (README, the thirty-first session)."""
     free_bits: float = 1.0
     """KL floor in nats of eq:L_dyn and eq:L_rep."""
     reward_bins: int = 255
@@ -95,6 +99,11 @@ class WorldModelConfig:
             self.action_input in ("separate", "concat"),
             "WorldModelConfig.action_input",
             f'must be "separate" or "concat", got {self.action_input!r}',
+        )
+        _require(
+            self.cont_reads in ("feat", "stoch"),
+            "WorldModelConfig.cont_reads",
+            f'must be "feat" or "stoch", got {self.cont_reads!r}',
         )
         _require(self.free_bits >= 0.0, "WorldModelConfig.free_bits", "must be >= 0")
         _require(

@@ -188,9 +188,9 @@ class WorldModelAgent:
 
     @property
     def cont_head(self) -> heads.ContinueHead:
-        """c ~ p(c|h,z), Bernoulli logit."""
+        """c ~ p(c|h,z) (or p(c|z), ``cont_reads = "stoch"``), Bernoulli logit."""
         wm = self.cfg.world_model
-        return heads.ContinueHead(wm.units, wm.layers)
+        return heads.ContinueHead(wm.units, wm.layers, wm.deter if wm.cont_reads == "stoch" else 0)
 
     @property
     def actor(self) -> heads.Actor:

@@ -50,15 +50,18 @@ class ContinueHead(nn.Module):
     Attributes:
         units: hidden width.
         layers: hidden layers.
+        skip: leading features left out (``WorldModelConfig.cont_reads = "stoch"`` passes D:
+            the head then reads z_t alone, not h_t).
     """
 
     units: int
     layers: int
+    skip: int = 0
 
     @nn.compact
     def __call__(self, feat: Array) -> Array:
         """[..., F] -> [...] logits."""
-        return MLP(1, self.units, self.layers, name="mlp")(feat)[..., 0]
+        return MLP(1, self.units, self.layers, name="mlp")(feat[..., self.skip :])[..., 0]
 
 
 class EmbeddingDecoder(nn.Module):

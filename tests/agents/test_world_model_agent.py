@@ -230,3 +230,23 @@ def test_actor_critic__start_stride_imagines_from_every_kth_posterior(cfg):
     for name in ("loss/actor", "loss/critic", "actor/entropy"):
         np.testing.assert_allclose(got[name], want[name], rtol=1e-5, atol=1e-6, err_msg=name)
     assert not np.isclose(float(got["loss/critic"]), float(full["loss/critic"]))
+
+
+def test_cont_reads_stoch__the_continue_head_ignores_h(cfg):
+    """``WorldModelConfig.cont_reads = "stoch"``: the continue logit is a function of z alone
+    (changing h leaves it, changing z moves it); the default reads both."""
+    rng = np.random.default_rng(0)
+    wm = cfg.world_model
+    feat = jnp.asarray(rng.normal(size=(3, wm.feat_size)), jnp.float32)
+    other_h = feat.at[:, : wm.deter].set(rng.normal(size=(3, wm.deter)))
+    other_z = feat.at[:, wm.deter :].set(rng.normal(size=(3, wm.stoch_size)))
+    for reads, h_matters in (("stoch", False), ("feat", True)):
+        config = dataclasses.replace(cfg, world_model=dataclasses.replace(wm, cont_reads=reads))
+        agent = make_agent(config, E, ActionSpec(True, 5))
+        params = wma.init_state(agent, jax.random.PRNGKey(0)).params["world_model"]["cont"]
+        logit = agent.cont_head.apply(params, feat)
+        assert not np.allclose(agent.cont_head.apply(params, other_z), logit), reads
+        moved = not np.allclose(agent.cont_head.apply(params, other_h), logit)
+        assert moved == h_matters, reads
+    with pytest.raises(ValueError, match="cont_reads"):
+        dataclasses.replace(wm, cont_reads="deter")
