@@ -29,7 +29,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -258,14 +258,24 @@ def run_episode(
         progress=totals["progress"],
         success=None if success is None else bool(success),
         truncated=bool(truncated and not terminated),
-        npc_crashed=bool(info["npc_crashed"]) if "npc_crashed" in info else None,
-        crashed_after_npc_crash=(
+        **wreck_fields(info, crashed),
+        action_counts=None if counts is None else [int(c) for c in counts],
+    )
+
+
+def wreck_fields(info: Mapping[str, Any], crashed: bool | None) -> dict[str, bool | None]:
+    """An episode's NPC-wreck fields from its last step's info (the driving tasks' ``npc_crashed``
+    and ``npc_crashed_before`` counts, ``envs.tasks``): ``npc_crashed`` (another vehicle had
+    crashed by the end) and ``crashed_after_npc_crash`` (the ego crashed with one already on the
+    road); None where the env does not report them."""
+    return {
+        "npc_crashed": bool(info["npc_crashed"]) if "npc_crashed" in info else None,
+        "crashed_after_npc_crash": (
             bool(crashed and info["npc_crashed_before"])
             if crashed is not None and "npc_crashed_before" in info
             else None
         ),
-        action_counts=None if counts is None else [int(c) for c in counts],
-    )
+    }
 
 
 def _discrete_actions(space: Any) -> tuple[int, int] | None:

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from hanoiworld_jax.evaluation import wreck_fields
 from hanoiworld_jax.runlock import RunLock
 from hanoiworld_jax.training.agent import build_agent
 from hanoiworld_jax.training.collection import (
@@ -750,14 +751,11 @@ def record_chunk(run: Run, spec: PolicySpec, calls: int, result: Any, seconds: f
             "reward_paper": ep.reward_paper,
             "reward_env": ep.reward_env,
         }
-        # The driving tasks' wreck fields (envs.tasks): how much of the experience holds an NPC
-        # wreck, and how often the ego hit one (the roundabout's main crash).
-        if "npc_crashed" in ep.info:
-            record["npc_crashed"] = float(ep.info["npc_crashed"] > 0)
-        if "npc_crashed_before" in ep.info and ep.crashed is not None:
-            record["crashed_after_npc_crash"] = float(
-                bool(ep.crashed) and ep.info["npc_crashed_before"] > 0
-            )
+        # The driving tasks' wreck fields, as the evaluation's: how much of the experience holds
+        # an NPC wreck, and how often the ego hit one (the roundabout's main crash).
+        for name, value in wreck_fields(ep.info, ep.crashed).items():
+            if value is not None:
+                record[name] = float(value)
         run.logger.write(counters.env_steps, record, kind="episode")
     if run.bar is not None:
         run.bar.update(calls * sched.num_envs)
