@@ -165,7 +165,7 @@ class Budget:
 
     tasks: tuple[str, ...]
     preset: str
-    """Run preset (sizes and defaults): debug, quick, long or paper."""
+    """Run preset (sizes and defaults): debug, quick, long, long-x4 or paper."""
     env_steps: dict[str, int]
     """Env steps per agent (``"*"`` for all)."""
     eval_episodes: int

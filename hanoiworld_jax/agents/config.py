@@ -267,11 +267,23 @@ PRESETS["long"] = dataclasses.replace(
     PRESETS["quick"],
     world_model=dataclasses.replace(PRESETS["quick"].world_model, lr=3e-4),
 )
+# ``long-x4``: long with the reward and continue losses also on the prior's features
+# (``WorldModelLossScales.reward_prior`` / ``continuation_prior`` at 1; NOT the paper's), the
+# world model of the ``long-x4`` run preset's roundabout recipe (README, "Current results").
+PRESETS["long-x4"] = dataclasses.replace(
+    PRESETS["long"],
+    world_model=dataclasses.replace(
+        PRESETS["long"].world_model,
+        scales=dataclasses.replace(
+            PRESETS["long"].world_model.scales, reward_prior=1.0, continuation_prior=1.0
+        ),
+    ),
+)
 """Named sizes; ``paper`` is the dataclass defaults."""
 
 
 def agent_config(name: str) -> AgentConfig:
-    """The named preset ("debug", "quick", "long" or "paper")."""
+    """The named preset ("debug", "quick", "long", "long-x4" or "paper")."""
     if name not in PRESETS:
         raise ValueError(f"unknown agent preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]

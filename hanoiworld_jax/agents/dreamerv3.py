@@ -81,6 +81,7 @@ PIXEL_PRESETS: dict[str, PixelConfig] = {
     "debug": PixelConfig(depth=4),
     "quick": PixelConfig(depth=8),
     "long": PixelConfig(depth=8),  # the long run preset changes the schedule only
+    "long-x4": PixelConfig(depth=8),  # so does long-x4 (and the world model's loss scales)
     "paper": PixelConfig(depth=32),
 }
 """CNN sizes matching :data:`hanoiworld_jax.agents.config.PRESETS` by name."""

@@ -175,6 +175,7 @@ VQ_PRESETS: dict[str, VQAgentConfig] = {
     "paper": VQAgentConfig(),
 }  # fmt: skip
 VQ_PRESETS["long"] = VQ_PRESETS["quick"]  # the long run preset changes the schedule only
+VQ_PRESETS["long-x4"] = VQ_PRESETS["quick"]  # long-x4: the schedule and action repeat only
 """Named sizes, matching :data:`hanoiworld_jax.agents.config.PRESETS` by name."""
 
 

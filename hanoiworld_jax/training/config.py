@@ -72,6 +72,11 @@ class RunPreset:
     """Episodes at once in the final and the selected checkpoint's evaluations (each env in a
     worker process, the agent acting in a thread per worker; ``EvalConfig.workers``): the
     same records as 1, in about 1/N of the time on N free cores once training has ended."""
+    action_repeat: int = 1
+    """Task steps per agent decision the preset was measured at (``TrainConfig.action_repeat``
+    when that is not given). In a preset ``env_steps``, ``warmup_steps`` and ``train_ratio``
+    count task steps; ``TrainConfig.schedule`` turns them into agent steps and holds the run's
+    repeat here."""
 
 
 RUN_PRESETS: dict[str, RunPreset] = {
@@ -142,6 +147,22 @@ RUN_PRESETS["long"] = dataclasses.replace(
     curve_episodes=10,
     terminal_fraction=0.0,
 )
+# The roundabout recipe (README, "Current results", the thirtieth and thirty-first sessions):
+# long's schedule with 4x its task steps (32000: about 580 roundabout episodes) at a quarter of
+# its train ratio per task step, so the same 3937 updates; the agent decides every 4 task steps
+# (0.8 s: a crash is 1-3 decisions after its cause, not 5-15), and the world model's reward and
+# continue losses also on the prior's features (agents.config PRESETS["long-x4"]; NOT the
+# paper's). 20 curve episodes per point. Measured on roundabout-fast-zoom with HanoiWorld, seeds
+# 0-2: 75-78 min each three at once (40-56 min two at a time), final checkpoints pooled 0.047 /
+# 34.59 (collision rate / paper reward, 150 held-out episodes).
+RUN_PRESETS["long-x4"] = dataclasses.replace(
+    RUN_PRESETS["long"],
+    agent_size="long-x4",
+    env_steps=32_000,
+    train_ratio=64.0,
+    curve_episodes=20,
+    action_repeat=4,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,9 +178,11 @@ class TrainConfig:
     registered id (the toy tasks hanoiworld/bandit, hanoiworld/delayed) or
     package.module:callable returning a gymnasium.Env (such a task trains on its env's reward;
     --action must name its action space)."""
-    preset: Literal["debug", "quick", "long", "paper"] = "quick"
+    preset: Literal["debug", "quick", "long", "long-x4", "paper"] = "quick"
     """Budget and sizes: debug (seconds, tests), quick (<= 30 min on 2 CPU cores), long (quick's
-    networks, 8000 env steps, 3750 updates), paper."""
+    networks, 8000 env steps, 3750 updates), long-x4 (the roundabout recipe: long's updates on
+    4x its task steps, action repeat 4, the prior-feature head losses; 40-56 min two runs at
+    a time on 2 cores), paper."""
     seed: int = 0
     """Root seed: network init, collection seeds (seed*1000 + ...), RNG keys."""
     encoder: Path | None = None
@@ -199,12 +222,13 @@ class TrainConfig:
     terminal_fraction: float | None = None
     """Override the preset's share of each replayed batch's windows that hold a terminal
     step (crash-window oversampling, in [0, 1])."""
-    action_repeat: int = 1
+    action_repeat: int | None = None
     """Task steps per agent decision (envs.repeat.ActionRepeat; 1: the agent acts on every 5 Hz
-    step). With K > 1 the preset's env steps and warm-up steps are divided by K and its train
-    ratio multiplied by K, so the run takes the same task steps and makes the same updates as
-    with 1; --env-steps, --warmup-steps and --train-ratio count agent steps and are taken as
-    given. Run directory runs/<agent>_<task>_<preset>_x<K>_seed<seed>."""
+    step); default: the preset's (4 for long-x4, 1 for the others). With K > 1 the preset's
+    env steps and warm-up steps are divided by K and its train ratio multiplied by K, so the
+    run takes the same task steps and makes the same updates as with 1; --env-steps,
+    --warmup-steps and --train-ratio count agent steps and are taken as given. Run directory
+    runs/<agent>_<task>_<preset>_x<K>_seed<seed> when K is not the preset's."""
     num_envs: int | None = None
     """Override the preset's number of parallel envs."""
     eval_episodes: int | None = None
@@ -266,6 +290,12 @@ class TrainConfig:
             raise ValueError(f"agent must be one of {AGENTS}, got {self.agent!r}")
         if self.preset not in RUN_PRESETS:
             raise ValueError(f"preset must be one of {sorted(RUN_PRESETS)}, got {self.preset!r}")
+        if self.action_repeat is None:
+            # Resolved once here, so every reader (and config.json) sees the int in use.
+            object.__setattr__(self, "action_repeat", RUN_PRESETS[self.preset].action_repeat)
+        from hanoiworld_jax.envs.repeat import check_action_repeat
+
+        check_action_repeat(self.action_repeat, "action_repeat")
         from hanoiworld_jax.envs import resolve_task
 
         # A driving task, a gymnasium id or module:callable, its spaces checked; refuses the
@@ -296,9 +326,6 @@ class TrainConfig:
                 f"terminal_fraction must be in [0, 1] (a share of the batch), got "
                 f"{self.terminal_fraction}"
             )
-        from hanoiworld_jax.envs.repeat import check_action_repeat
-
-        check_action_repeat(self.action_repeat, "action_repeat")
         if self.action_repeat > 1 and self.collector == "ray":
             raise ValueError(
                 "action_repeat: --action-repeat is applied by the local collector's envs; the "
@@ -356,7 +383,9 @@ class TrainConfig:
 
     @property
     def schedule(self) -> RunPreset:
-        """The preset with this config's overrides applied."""
+        """The preset with this config's overrides applied: env steps, warm-up steps and the
+        train ratio count agent steps (the preset's task steps / ``action_repeat``), and
+        ``action_repeat`` is the run's."""
         base = RUN_PRESETS[self.preset]
         repeat = self.action_repeat
         if repeat > 1:
@@ -367,6 +396,7 @@ class TrainConfig:
                 warmup_steps=round(base.warmup_steps / repeat),
                 train_ratio=base.train_ratio * repeat,
             )
+        base = dataclasses.replace(base, action_repeat=repeat)
         overrides = {
             name: getattr(self, name)
             for name in (
@@ -492,7 +522,9 @@ class TrainConfig:
 
         # Gymnasium ids and module:callable names hold "/" and ":"; driving names are kept.
         task = resolve_task(self.task).safe_name
-        repeat = f"_x{self.action_repeat}" if self.action_repeat > 1 else ""
+        # Named when not the preset's own (so long-x4 at --action-repeat 1 is _x1).
+        own = self.action_repeat == RUN_PRESETS[self.preset].action_repeat
+        repeat = "" if own else f"_x{self.action_repeat}"
         return Path("runs") / f"{self.agent_name}_{task}_{self.preset}{repeat}_seed{self.seed}"
 
 

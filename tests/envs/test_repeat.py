@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import pickle
 
@@ -108,3 +109,40 @@ def test_train_config__refuses_a_bad_action_repeat_and_the_ray_collector():
         TrainConfig(action_repeat=0)
     with pytest.raises(ValueError, match="--collector subprocess"):
         TrainConfig(action_repeat=2, collector="ray")
+
+
+def test_long_x4_preset__is_the_roundabout_recipe_under_one_name():
+    """``--preset long-x4`` is the command line the roundabout row was measured with (README,
+    "Current results"): long, --action-repeat 4 --env-steps 8000 --train-ratio 256
+    --curve-episodes 20, and both prior-feature head losses at 1."""
+    named = TrainConfig(task="roundabout-fast-zoom", preset="long-x4")
+    recipe = TrainConfig(
+        task="roundabout-fast-zoom",
+        preset="long",
+        action_repeat=4,
+        env_steps=8000,
+        train_ratio=256.0,
+        curve_episodes=20,
+    )
+    assert named.action_repeat == 4
+    assert named.schedule == dataclasses.replace(recipe.schedule, agent_size="long-x4")
+    scales = named.agent_settings().world_model.scales
+    assert (scales.reward_prior, scales.continuation_prior) == (1.0, 1.0)
+    long_agent = recipe.agent_settings()
+    assert long_agent.world_model.scales.reward_prior == 0.0
+    prior_scales = dataclasses.replace(
+        long_agent.world_model.scales, reward_prior=1.0, continuation_prior=1.0
+    )
+    assert named.agent_settings() == dataclasses.replace(
+        long_agent, world_model=dataclasses.replace(long_agent.world_model, scales=prior_scales)
+    )
+    # The preset's own repeat leaves the run name alone; another one is named, 1 included.
+    assert str(named.out_dir).endswith("hanoiworld_roundabout-fast-zoom_long-x4_seed0")
+    every_step = TrainConfig(task="roundabout-fast-zoom", preset="long-x4", action_repeat=1)
+    assert str(every_step.out_dir).endswith("_long-x4_x1_seed0")
+    # At repeat 1 the preset's task steps are agent steps: the same 3937 updates.
+    a, b = every_step.schedule, named.schedule
+    assert (a.env_steps, a.train_ratio, a.action_repeat) == (32_000, 64.0, 1)
+    assert (a.env_steps - a.warmup_steps) * a.train_ratio == (
+        b.env_steps - b.warmup_steps
+    ) * b.train_ratio
