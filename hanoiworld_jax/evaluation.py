@@ -94,8 +94,9 @@ class EvalConfig:
     gymnasium id / package.module:callable with 64x64x3 uint8 frames (e.g. hanoiworld/bandit).
     Default: with --run-dir the task the run trained on, otherwise merge."""
     policy: str = "slower"
-    """Scripted policy (random, idle, slower, safe; circle for continuous highway; only random
-    on a task that is not a driving task)."""
+    """Scripted policy (random, idle, slower, safe, and the constant faster, lane_left,
+    lane_right; circle for continuous highway; only random on a task that is not a driving
+    task)."""
     episodes: int = 100
     """Number of episodes; episode i is reset with seed `seed + i`."""
     seed: int = 0

@@ -2,7 +2,9 @@
 
 Discrete (all tasks): ``random`` (uniform over the 5 meta-actions, seeded by ``reset``),
 ``idle`` (always IDLE), ``slower`` (always SLOWER: on highway-v0 it settles at 20 m/s, below the
-traffic, and practically never crashes) and ``safe`` (rule-based, reads the simulator state):
+traffic, and practically never crashes), ``faster``, ``lane_left`` and ``lane_right`` (always
+that action: the other constant policies, so that a learned policy that is one of them can be
+told by its scores) and ``safe`` (rule-based, reads the simulator state):
 
 1. *Conflict*: if, under constant velocities, a vehicle now ahead of the ego (its centre in
    front of the ego's centre) enters a box around the ego (``conflict_rear`` behind to
@@ -34,10 +36,17 @@ import numpy as np
 from hanoiworld_jax.envs import reward as reward_lib
 from hanoiworld_jax.envs.tasks import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 
-DISCRETE_POLICIES: tuple[str, ...] = ("random", "idle", "slower", "safe")
+DISCRETE_POLICIES: tuple[str, ...] = (
+    "random", "idle", "slower", "safe", "faster", "lane_left", "lane_right"
+)  # fmt: skip
 CONTINUOUS_POLICIES: tuple[str, ...] = ("random", "idle", "circle")
-SCRIPTED_POLICIES: tuple[str, ...] = ("random", "idle", "slower", "safe", "circle")
-"""Every scripted policy name (``circle`` is continuous-only; ``slower`` and ``safe`` discrete)."""
+SCRIPTED_POLICIES: tuple[str, ...] = (*DISCRETE_POLICIES, "circle")
+"""Every scripted policy name (``circle`` is continuous-only; the others but ``random`` and
+``idle`` discrete-only)."""
+_CONSTANT_DISCRETE = {
+    "idle": IDLE, "slower": SLOWER, "faster": FASTER, "lane_left": LANE_LEFT,
+    "lane_right": LANE_RIGHT,
+}  # fmt: skip
 
 LANE_WIDTH = 4.0
 """highway-env's default lane width (m), the same on every task."""
@@ -229,10 +238,8 @@ def make_scripted_policy(name: str, *, action: str = "discrete", seed: int = 0) 
             )
         if name == "random":
             return RandomPolicy(action, seed)
-        if name == "idle":
-            return ConstantPolicy("idle", IDLE)
-        if name == "slower":
-            return ConstantPolicy("slower", SLOWER)
+        if name in _CONSTANT_DISCRETE:
+            return ConstantPolicy(name, _CONSTANT_DISCRETE[name])
         return SafeDriver()
     if action == "continuous":
         if name not in CONTINUOUS_POLICIES:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hanoiworld_jax.envs import SCRIPTED_POLICIES, make_env, make_scripted_policy
-from hanoiworld_jax.envs.tasks import IDLE, SLOWER
+from hanoiworld_jax.envs.tasks import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 
 
 def run_episode(task, name, seed, action="discrete", **env_kwargs):
@@ -21,7 +21,9 @@ def run_episode(task, name, seed, action="discrete", **env_kwargs):
 
 
 def test_make_scripted_policy__unknown_names_list_valid_ones():
-    with pytest.raises(ValueError, match="'careful'.*random, idle, slower, safe"):
+    with pytest.raises(
+        ValueError, match="'careful'.*random, idle, slower, safe, faster, lane_left, lane_right"
+    ):
         make_scripted_policy("careful")
     with pytest.raises(ValueError, match="needs action='continuous'"):
         make_scripted_policy("circle")
@@ -29,13 +31,18 @@ def test_make_scripted_policy__unknown_names_list_valid_ones():
         make_scripted_policy("safe", action="continuous")
     with pytest.raises(ValueError, match="unknown action mode"):
         make_scripted_policy("idle", action="meta")
-    assert set(SCRIPTED_POLICIES) == {"random", "idle", "slower", "safe", "circle"}
+    assert set(SCRIPTED_POLICIES) == {
+        "random", "idle", "slower", "safe", "faster", "lane_left", "lane_right", "circle"
+    }  # fmt: skip
 
 
 def test_constant_policies__fixed_actions():
     obs = np.zeros((64, 64, 3), np.uint8)
     assert make_scripted_policy("idle").act(obs, None) == IDLE
     assert make_scripted_policy("slower").act(obs, None) == SLOWER
+    assert make_scripted_policy("faster").act(obs, None) == FASTER
+    assert make_scripted_policy("lane_left").act(obs, None) == LANE_LEFT
+    assert make_scripted_policy("lane_right").act(obs, None) == LANE_RIGHT
     np.testing.assert_array_equal(
         make_scripted_policy("idle", action="continuous").act(obs, None), [0.0, 0.0]
     )
