@@ -150,7 +150,7 @@ RUN_PRESETS["long"] = dataclasses.replace(
 # The roundabout recipe (README, "Current results", the thirtieth and thirty-first sessions):
 # long's schedule with 4x its task steps (32000: about 580 roundabout episodes) at a quarter of
 # its train ratio per task step, so the same 3937 updates; the agent decides every 4 task steps
-# (0.8 s: a crash is 1-3 decisions after its cause, not 5-15), and the world model's reward and
+# (0.8 s, as DreamerV3 repeats actions 4x on Atari), and the world model's reward and
 # continue losses also on the prior's features (agents.config PRESETS["long-x4"]; NOT the
 # paper's). 20 curve episodes per point. Measured on roundabout-fast-zoom with HanoiWorld, seeds
 # 0-2: 75-78 min each three at once (40-56 min two at a time), final checkpoints pooled 0.047 /
