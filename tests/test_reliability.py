@@ -477,3 +477,33 @@ def test_train__serial_ctrl_c_in_a_collect_chunk_saves_a_queue_that_holds_its_co
     assert timings["updates"] == 40 and timings["env_steps"] == 100
     steps = [r["step"] for r in read_metrics(run_copy / "metrics.jsonl", kind="train")]
     assert steps == list(range(1, 41))
+
+
+def test_train__sigterm_saves_like_ctrl_c_and_the_handler_is_restored(run_copy, monkeypatch):
+    """`kill PID` (SIGTERM) in the middle of a collect chunk saves the paired checkpoint and
+    queue as Ctrl-C does (the Ctrl-C test above), then puts the previous handler back."""
+    seen = []
+    # A handler that does not raise: if train did not install its own, the signal would only be
+    # recorded here and pytest.raises below would fail (instead of SIGTERM ending pytest).
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append(signum))
+    added = {"n": 0}
+    add_batch = TransitionQueue.add_batch
+
+    def terminating(self, steps, streams=None):
+        add_batch(self, steps, streams)
+        added["n"] += 1
+        if added["n"] == 13:  # resumed at env step 60: the chunk 70-80 has stored 3 steps
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(TransitionQueue, "add_batch", terminating)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(config(run_copy, env_steps=100, checkpoint_every=3, resume=True))
+        assert seen == []  # train's handler took the signal
+        os.kill(os.getpid(), signal.SIGTERM)  # the test's own handler again, not train's
+        assert seen == [signal.SIGTERM]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    queue = TransitionQueue.load(run_copy / "replay" / "25.npz")
+    assert queue.saved_with == {"updates": 25, "env_steps": 73}
+    assert queue.num_steps_added == 73

@@ -7,7 +7,8 @@
 2. and 3. :func:`collect_phase` then :func:`update_phase`, alternating until the env-step
    budget is spent: collection with the random warm-up policy, then with the agent's exploring
    policy; training up to the number of updates the train ratio allows so far, with a
-   checkpoint every ``checkpoint_every`` updates. :meth:`Run.save` at the end (and on Ctrl-C).
+   checkpoint every ``checkpoint_every`` updates. :meth:`Run.save` at the end (and on Ctrl-C
+   or SIGTERM: :mod:`hanoiworld_jax.training.signals`).
    With ``--overlap`` the two run at once (:mod:`hanoiworld_jax.training.overlap`): a collector
    thread steps the envs while this thread trains, under the same train ratio. Every
    ``eval_every`` updates a point of the learning curve
@@ -68,6 +69,7 @@ from hanoiworld_jax.training.curves import (
 from hanoiworld_jax.training.observation import Observation, setup_observation
 from hanoiworld_jax.training.run_eval import evaluate_agent, run_keys
 from hanoiworld_jax.training.selection import SELECTED_EVAL_DIR, CurveSelection
+from hanoiworld_jax.training.signals import terminate_as_interrupt
 
 log = logging.getLogger(__name__)
 
@@ -967,12 +969,14 @@ def train(
         "world_model_losses": world_model_losses,
         "actor_critic_losses": actor_critic_losses,
     }
-    run = open_run(cfg, losses)
-    try:
-        return _train_opened(run)
-    finally:
-        if run.lock is not None:
-            run.lock.release()
+    # SIGTERM (`kill PID`, a scheduler's preemption) saves first, as Ctrl-C does.
+    with terminate_as_interrupt():
+        run = open_run(cfg, losses)
+        try:
+            return _train_opened(run)
+        finally:
+            if run.lock is not None:
+                run.lock.release()
 
 
 def _train_opened(run: Run) -> dict[str, Any]:
