@@ -448,19 +448,29 @@ def test_queue__old_untagged_file_still_loads(tmp_path):
     assert len(loaded) == 0 and loaded.saved_with is None
 
 
-def test_train__serial_ctrl_c_in_a_collect_chunk_saves_a_queue_that_holds_its_counted_steps(
-    run_copy, monkeypatch
-):
+def _after_add_batch(monkeypatch, call: int, action) -> None:
+    """Runs ``action()`` right after the ``call``-th ``TransitionQueue.add_batch`` (from 1)."""
     added = {"n": 0}
     add_batch = TransitionQueue.add_batch
 
-    def interrupting(self, steps, streams=None):
+    def wrapped(self, steps, streams=None):
         add_batch(self, steps, streams)
         added["n"] += 1
-        if added["n"] == 13:  # resumed at env step 60: the chunk 70-80 has stored 3 steps
-            raise KeyboardInterrupt
+        if added["n"] == call:
+            action()
 
-    monkeypatch.setattr(TransitionQueue, "add_batch", interrupting)
+    monkeypatch.setattr(TransitionQueue, "add_batch", wrapped)
+
+
+def _ctrl_c() -> None:
+    raise KeyboardInterrupt
+
+
+def test_train__serial_ctrl_c_in_a_collect_chunk_saves_a_queue_that_holds_its_counted_steps(
+    run_copy, monkeypatch
+):
+    # Resumed at env step 60: after the 13th add, the chunk 70-80 has stored 3 steps.
+    _after_add_batch(monkeypatch, 13, _ctrl_c)
     # checkpoint_every 3: update 25 (after the chunk 60-70) is not on disk when Ctrl-C comes.
     with pytest.raises(KeyboardInterrupt):
         train(config(run_copy, env_steps=100, checkpoint_every=3, resume=True))
@@ -486,16 +496,8 @@ def test_train__sigterm_saves_like_ctrl_c_and_the_handler_is_restored(run_copy, 
     # A handler that does not raise: if train did not install its own, the signal would only be
     # recorded here and pytest.raises below would fail (instead of SIGTERM ending pytest).
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append(signum))
-    added = {"n": 0}
-    add_batch = TransitionQueue.add_batch
-
-    def terminating(self, steps, streams=None):
-        add_batch(self, steps, streams)
-        added["n"] += 1
-        if added["n"] == 13:  # resumed at env step 60: the chunk 70-80 has stored 3 steps
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    monkeypatch.setattr(TransitionQueue, "add_batch", terminating)
+    # The same moment as the Ctrl-C test's: the chunk 70-80 has stored 3 steps.
+    _after_add_batch(monkeypatch, 13, lambda: os.kill(os.getpid(), signal.SIGTERM))
     try:
         with pytest.raises(KeyboardInterrupt):
             train(config(run_copy, env_steps=100, checkpoint_every=3, resume=True))
